@@ -1,0 +1,1 @@
+"""Pure numerics (numpy/scipy/osqp). Never imports rclpy."""

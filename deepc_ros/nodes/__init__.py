@@ -1,0 +1,1 @@
+"""Thin rclpy wrappers: one class per node, each module with a main()."""

@@ -1,0 +1,1 @@
+"""Pure physics models (numpy/pymunk). Never imports rclpy."""

@@ -1,0 +1,1 @@
+"""Command-line tools: build_hankel, deepc_tune, deepc_demo."""

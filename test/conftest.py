@@ -1,0 +1,10 @@
+"""Test-wide setup: keep DDS on this machine and give each test process its own domain."""
+
+import os
+
+# Must be set before any rclpy.init() (DESIGN.md section 8).
+os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
+# A distinct domain per test process, so parallel runs (or a developer's running nodes)
+# never see each other's topics. Domains 1..100 are valid for Fast DDS on Linux.
+os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+os.environ.setdefault("MPLBACKEND", "Agg")
