@@ -1,0 +1,74 @@
+"""Message <-> array conversions shared by all nodes (one place for the wire formats)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from geometry_msgs.msg import PointStamped
+from sensor_msgs.msg import JointState
+from std_msgs.msg import Float64MultiArray
+
+from deepc_ros.core.channels import JOINT_NAMES
+
+#: Allowed values of the `command_format` parameters.
+COMMAND_FORMATS = ("joint_state", "float64_multi_array")
+
+
+def make_command(names, velocities, stamp, fmt: str = "joint_state"):
+    """Joint velocity command message in `fmt` (JointState by name or Float64MultiArray).
+
+    Refuses (ValueError) non-finite values: a command to the machine is never NaN/inf.
+    """
+    vel = [float(v) for v in velocities]
+    if len(vel) != len(names):
+        raise ValueError(f"{len(vel)} velocities for {len(names)} joints")
+    if not all(math.isfinite(v) for v in vel):
+        raise ValueError("refusing to publish a non-finite joint velocity command")
+    if fmt == "joint_state":
+        msg = JointState()
+        msg.header.stamp = stamp
+        msg.name = list(names)
+        msg.velocity = vel
+        return msg
+    if fmt == "float64_multi_array":
+        msg = Float64MultiArray()
+        msg.data = vel
+        return msg
+    raise ValueError(f"unknown command format '{fmt}' (use one of {', '.join(COMMAND_FORMATS)})")
+
+
+def command_type(fmt: str):
+    """Message class for a command format."""
+    if fmt == "joint_state":
+        return JointState
+    if fmt == "float64_multi_array":
+        return Float64MultiArray
+    raise ValueError(f"unknown command format '{fmt}' (use one of {', '.join(COMMAND_FORMATS)})")
+
+
+def joint_state_positions(msg: JointState, names=JOINT_NAMES) -> np.ndarray:
+    """Positions of `names` from a JointState (NaN for a joint the message lacks)."""
+    index = {n: i for i, n in enumerate(msg.name)}
+    out = np.full(len(names), np.nan)
+    for k, name in enumerate(names):
+        i = index.get(name)
+        if i is not None and i < len(msg.position):
+            out[k] = msg.position[i]
+    return out
+
+
+def point_xz(msg: PointStamped) -> np.ndarray:
+    """(x, z) of a PointStamped in the cabin frame."""
+    return np.array([msg.point.x, msg.point.z], dtype=float)
+
+
+def make_point(xz, stamp, frame_id: str = "cabin") -> PointStamped:
+    """PointStamped at (x, 0, z) in `frame_id`."""
+    msg = PointStamped()
+    msg.header.stamp = stamp
+    msg.header.frame_id = frame_id
+    msg.point.x = float(xz[0])
+    msg.point.y = 0.0
+    msg.point.z = float(xz[1])
+    return msg
