@@ -1,0 +1,42 @@
+"""Independent CVXPY formulation of DESIGN.md section 4, solved by Clarabel (test oracle)."""
+
+import math
+
+import cvxpy as cp
+
+
+def solve_reference(data, cfg, Q, R, u_ini, y_ini, r, u_min, u_max, y_min=None, y_max=None):
+    """Return (cost, u, y, g) of the section-4 problem written directly from the formula."""
+    n, t, m, p = cfg.n, cfg.t_ini, data.m, data.p
+    g = cp.Variable(data.columns)
+    u = cp.Variable((n, m))
+    y = cp.Variable((n, p))
+    cons = [
+        data.Up @ g == u_ini.reshape(-1),
+        data.Uf @ g == cp.vec(u, order="C"),
+        data.Yf @ g == cp.vec(y, order="C"),
+    ]
+    cost = 0
+    if cfg.lambda_y == math.inf:
+        cons.append(data.Yp @ g == y_ini.reshape(-1))
+    else:
+        sigma = cp.Variable(t * p)
+        cons.append(data.Yp @ g == y_ini.reshape(-1) + sigma)
+        cost += cfg.lambda_y * cp.norm1(sigma)
+    for k in range(n):
+        cost += cp.quad_form(y[k] - r[k], Q) + cp.quad_form(u[k], R)
+        du = u[k] - (u_ini[-1] if k == 0 else u[k - 1])
+        cost += cfg.lambda_u * cp.norm_inf(du)
+        cons += [u[k] >= u_min, u[k] <= u_max]
+        if y_min is not None:
+            cons += [y[k] >= y_min]
+        if y_max is not None:
+            cons += [y[k] <= y_max]
+    for k in range(n - 1):
+        prev = y_ini[-1] if k == 0 else y[k - 1]
+        cost += cfg.lambda_a * cp.norm_inf((y[k + 1] - 2 * y[k] + prev) / cfg.dt**2)
+    cost += cfg.lambda_g * cp.norm1(g)
+    prob = cp.Problem(cp.Minimize(cost), cons)
+    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
+    assert prob.status == cp.OPTIMAL, prob.status
+    return float(prob.value), u.value, y.value, g.value
