@@ -5,6 +5,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from builtin_interfaces.msg import Time
 from geometry_msgs.msg import PointStamped
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
@@ -71,4 +72,40 @@ def make_point(xz, stamp, frame_id: str = "cabin") -> PointStamped:
     msg.point.x = float(xz[0])
     msg.point.y = 0.0
     msg.point.z = float(xz[1])
+    return msg
+
+
+def command_velocities(msg, names=JOINT_NAMES) -> np.ndarray:
+    """Joint velocity vector in `names` order from a command message.
+
+    JointState: matched by joint name; joints the message omits are 0 (valve closed).
+    Float64MultiArray: exactly len(names) values in `names` order.
+    ValueError naming the problem: unknown joint name, wrong length, non-finite value.
+    """
+    if isinstance(msg, JointState):
+        if len(msg.velocity) != len(msg.name):
+            raise ValueError(
+                f"command has {len(msg.velocity)} velocities for {len(msg.name)} joint names"
+            )
+        out = np.zeros(len(names))
+        for name, value in zip(msg.name, msg.velocity, strict=True):
+            if name not in names:
+                raise ValueError(f"command for unknown joint '{name}'")
+            out[list(names).index(name)] = value
+    elif isinstance(msg, Float64MultiArray):
+        if len(msg.data) != len(names):
+            raise ValueError(f"command has {len(msg.data)} values, expected {len(names)}")
+        out = np.array(msg.data, dtype=float)
+    else:
+        raise ValueError(f"unsupported command message type {type(msg).__name__}")
+    if not np.all(np.isfinite(out)):
+        raise ValueError("non-finite joint velocity command")
+    return out
+
+
+def stamp_from_seconds(t: float):
+    """builtin_interfaces/Time for `t` seconds (rounded to the nanosecond)."""
+    ns = int(round(t * 1e9))
+    msg = Time()
+    msg.sec, msg.nanosec = divmod(ns, 1_000_000_000)
     return msg
