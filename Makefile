@@ -9,6 +9,9 @@ DEMO_OUT ?= demo_out
 # DDS discovery must never leave this machine (DESIGN.md section 8).
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export MPLBACKEND := Agg
+# Small dense problems: one BLAS thread is faster than several fighting for 2 cores.
+export OPENBLAS_NUM_THREADS ?= 1
+export OMP_NUM_THREADS ?= 1
 export PYTHONDONTWRITEBYTECODE := 1
 
 .PHONY: venv test test-fast demo lint bench clean

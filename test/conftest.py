@@ -8,3 +8,7 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 # never see each other's topics. Domains 1..100 are valid for Fast DDS on Linux.
 os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
 os.environ.setdefault("MPLBACKEND", "Agg")
+# One BLAS thread: the problems are small, and a multi-threaded OpenBLAS on a shared 2-core
+# machine is up to 20x slower (measured). Must happen before numpy is imported.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
