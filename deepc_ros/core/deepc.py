@@ -1,0 +1,577 @@
+"""Regularized DeePC with the M545 extensions (thesis eqs. 5.1 and 6.3).
+
+The problem (DESIGN.md section 4, the contract for ``DeePCSolution.cost``)::
+
+    min  sum_{k=0}^{N-1} ( ||y_k - r_k||^2_Q + ||u_k||^2_R + lambda_u ||du_k||_inf )
+       + sum_{k=0}^{N-2} lambda_a ||a_k||_inf + lambda_g ||g||_1 + lambda_y ||sigma||_1
+    s.t. [Up; Yp; Uf; Yf] g = [u_ini; y_ini + sigma; u; y]
+         du_0 = u_0 - u_ini[-1],  du_k = u_k - u_{k-1}
+         a_0 = (y_1 - 2 y_0 + y_ini[-1]) / dt^2,  a_k = (y_{k+1} - 2 y_k + y_{k-1}) / dt^2
+         u_min <= u_k <= u_max,  y_min <= y_k <= y_max (when given)
+
+Two solvers, both exact (``DeePCConfig.solver``):
+
+* ``'dense'`` (default): u, y and sigma are eliminated, leaving a problem in g alone that
+  ``qp_dense.CondensedQP`` solves with a structure-exploiting interior point method followed
+  by an active-set polish that certifies the optimum (see that module).
+* ``'osqp'``: the straightforward sparse formulation (variables g, u, y, sigma and epigraph
+  variables t_g >= |g|, t_s >= |sigma|, s_k >= |du_k|_inf, e_k >= |a_k|_inf with the a-rows
+  scaled by dt^2), built once; each call updates only q, l, u and warm-starts from the
+  previous solution shifted by one step. Kept as the reference point of
+  ``benchmarks/bench_solver.py``: it needs thousands of ADMM iterations at the M545 sizes.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from deepc_ros.core.hankel import HankelData
+from deepc_ros.core.qp_dense import CondensedQP, QPVectors
+
+STATUSES = ("solved", "solved_inaccurate", "time_limit", "infeasible", "failed")
+#: 'dense': the exact structure-exploiting solver of qp_dense (default); 'osqp': the
+#: straightforward sparse OSQP formulation (kept as the reference point of the benchmark).
+SOLVERS = ("dense", "osqp")
+
+_OSQP_STATUS = {
+    osqp.SolverStatus.OSQP_SOLVED: "solved",
+    osqp.SolverStatus.OSQP_SOLVED_INACCURATE: "solved_inaccurate",
+    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE: "infeasible",
+    osqp.SolverStatus.OSQP_PRIMAL_INFEASIBLE_INACCURATE: "infeasible",
+    osqp.SolverStatus.OSQP_TIME_LIMIT_REACHED: "time_limit",
+}
+
+
+@dataclass
+class DeePCConfig:
+    """Horizons, weights, bounds and solver settings of DeePC (contract, DESIGN.md s. 3).
+
+    Q, R: (p, p)/(m, m) matrices or length-p/m vectors (diagonal) or scalars (times I).
+    u_min/u_max, y_min/y_max: scalar or per-channel vectors, physical units; None: no bound.
+    lambda_y = math.inf imposes sigma = 0 (hard constraint of 4.7); a lambda of 0 drops its term.
+    time_limit: seconds the solver may spend per call (None: no deadline); when reached the
+    call returns status 'time_limit' with the best (finite) iterate so far.
+    solver: 'dense' (default) or 'osqp' (see the module docstring). max_iter, eps_abs,
+    eps_rel, polish and warm_start configure OSQP only; the dense solver has fixed
+    tolerances (qp_dense.CERT_TOL, qp_dense.IPM_TOL) and is deterministic.
+    """
+
+    t_ini: int = 25
+    n: int = 25
+    dt: float = 0.05
+    Q: object = 1.0
+    R: object = 1.0
+    lambda_g: float = 0.0
+    lambda_y: float = math.inf
+    lambda_u: float = 0.0
+    lambda_a: float = 0.0
+    u_min: object = -math.inf
+    u_max: object = math.inf
+    y_min: object = None
+    y_max: object = None
+    time_limit: float | None = None
+    max_iter: int = 200000
+    eps_abs: float = 1e-6
+    eps_rel: float = 1e-6
+    polish: bool = True
+    warm_start: bool = True
+    verbose: bool = False
+    solver: str = "dense"
+
+    def __post_init__(self):
+        if int(self.t_ini) != self.t_ini or self.t_ini < 1:
+            raise ValueError(f"t_ini must be a positive integer, got {self.t_ini}")
+        if int(self.n) != self.n or self.n < 1:
+            raise ValueError(f"n must be a positive integer, got {self.n}")
+        self.t_ini, self.n = int(self.t_ini), int(self.n)
+        if not (math.isfinite(self.dt) and self.dt > 0):
+            raise ValueError(f"dt must be a positive number of seconds, got {self.dt}")
+        for name in ("lambda_g", "lambda_u", "lambda_a"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+            setattr(self, name, v)
+        self.lambda_y = float(self.lambda_y)
+        if math.isnan(self.lambda_y) or self.lambda_y < 0:
+            raise ValueError(f"lambda_y must be >= 0 or inf, got {self.lambda_y}")
+        if self.time_limit is not None and not (self.time_limit > 0):
+            raise ValueError(f"time_limit must be > 0 seconds or None, got {self.time_limit}")
+        if int(self.max_iter) < 1:
+            raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
+        if self.solver not in SOLVERS:
+            raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+
+
+@dataclass
+class DeePCSolution:
+    """Result of one DeePC solve (contract). Rows are time steps, oldest first.
+
+    On 'infeasible' or 'failed' with no usable iterate, u is zero (the safe command) and
+    y, g, sigma are NaN with cost = inf: check ``status`` (or ``ok``) before using a plan.
+    """
+
+    u: np.ndarray
+    y: np.ndarray
+    g: np.ndarray
+    sigma: np.ndarray
+    cost: float
+    status: str
+    solve_time: float
+    iterations: int = 0
+    info: dict = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        """True when the plan is a (possibly inaccurate) optimum."""
+        return self.status in ("solved", "solved_inaccurate")
+
+
+def _weight(w, dim: int, name: str) -> np.ndarray:
+    a = np.asarray(w, dtype=float)
+    if a.ndim == 0:
+        a = np.full(dim, float(a))
+    if a.ndim == 1:
+        if a.shape[0] != dim:
+            raise ValueError(f"{name} has {a.shape[0]} entries, expected {dim}")
+        a = np.diag(a)
+    if a.shape != (dim, dim):
+        raise ValueError(f"{name} must be ({dim}, {dim}), a length-{dim} vector or a scalar")
+    if not np.all(np.isfinite(a)):
+        raise ValueError(f"{name} contains NaN or inf")
+    if not np.allclose(a, a.T, rtol=1e-10, atol=1e-12):
+        raise ValueError(f"{name} must be symmetric")
+    if np.linalg.eigvalsh(a).min() < -1e-10 * max(1.0, np.abs(a).max()):
+        raise ValueError(f"{name} must be positive semidefinite")
+    return 0.5 * (a + a.T)
+
+
+def _bound(b, dim: int, name: str, default: float) -> np.ndarray:
+    if b is None:
+        return np.full(dim, default)
+    a = np.asarray(b, dtype=float)
+    if a.ndim == 0:
+        a = np.full(dim, float(a))
+    if a.shape != (dim,):
+        raise ValueError(f"{name} must be a scalar or have {dim} entries, got shape {a.shape}")
+    if np.any(np.isnan(a)):
+        raise ValueError(f"{name} contains NaN")
+    return a
+
+
+class DeePC:
+    """DeePC controller core: the QP of (6.3) built once, solved per control step (contract)."""
+
+    def __init__(self, data: HankelData, config: DeePCConfig):
+        if not isinstance(data, HankelData):
+            raise TypeError("data must be a HankelData")
+        cfg = config
+        if cfg.t_ini != data.t_ini or cfg.n != data.n:
+            raise ValueError(
+                f"config t_ini={cfg.t_ini}, n={cfg.n} do not match the data "
+                f"(t_ini={data.t_ini}, n={data.n})"
+            )
+        if not math.isclose(cfg.dt, data.dt, rel_tol=1e-9):
+            raise ValueError(f"config dt={cfg.dt} does not match the data dt={data.dt}")
+        self.data, self.config = data, cfg
+        m, p = data.m, data.p
+        self.m, self.p = m, p
+        self.Q = _weight(cfg.Q, p, "Q")
+        self.R = _weight(cfg.R, m, "R")
+        self.u_min = _bound(cfg.u_min, m, "u_min", -math.inf)
+        self.u_max = _bound(cfg.u_max, m, "u_max", math.inf)
+        self.y_min = _bound(cfg.y_min, p, "y_min", -math.inf)
+        self.y_max = _bound(cfg.y_max, p, "y_max", math.inf)
+        if np.any(self.u_min > self.u_max):
+            raise ValueError("u_min must be <= u_max for every input")
+        if np.any(self.y_min > self.y_max):
+            raise ValueError("y_min must be <= y_max for every output")
+        self._has_y_bounds = bool(np.any(np.isfinite(self.y_min) | np.isfinite(self.y_max)))
+        self._prev = None  # previous solution (OSQP: primal/dual; dense: active set)
+        if cfg.solver == "osqp":
+            self._build()
+        else:
+            self._build_dense()
+
+    # --- problem construction ------------------------------------------------------------
+    def _build_dense(self):
+        """The condensed problem in g (qp_dense): rows of the Hankel matrix, groups, bounds."""
+        cfg, d = self.config, self.data
+        m, p, n, t = self.m, self.p, cfg.n, cfg.t_ini
+        hard = cfg.lambda_y == math.inf
+        soft = not hard and cfg.lambda_y > 0
+        eq = [d.Up] + ([d.Yp] if hard else [])
+        ny = t * p if soft else 0  # sigma rows of w (only when they carry a cost)
+        nu_, nyf = n * m, n * p
+        rf = ny + nu_ + nyf
+        Z = np.vstack(eq + ([d.Yp] if soft else []) + [d.Uf, d.Yf])
+        re = sum(a.shape[0] for a in eq)
+        P = np.zeros((rf, rf))
+        iu, iy = slice(ny, ny + nu_), slice(ny + nu_, rf)
+        P[iu, iu] = np.kron(np.eye(n), 2.0 * self.R)
+        P[iy, iy] = np.kron(np.eye(n), 2.0 * self.Q)
+        A_rows, grp, lam = [], [], []
+        ng = 0
+        self._b_parts = []  # (kind, rows) to assemble the per-call offsets b
+        if soft:  # lambda_y |sigma_j|: one group per row
+            A_rows.append(np.eye(ny, rf))
+            grp.append(ng + np.arange(ny))
+            lam.append(np.full(ny, cfg.lambda_y))
+            ng += ny
+            self._b_parts.append(("sigma", ny))
+        if cfg.lambda_u > 0:  # lambda_u ||u_k - u_{k-1}||_inf
+            Du = np.kron(np.eye(n) - np.eye(n, k=-1), np.eye(m))
+            Au = np.zeros((nu_, rf))
+            Au[:, iu] = Du
+            A_rows.append(Au)
+            grp.append(ng + np.repeat(np.arange(n), m))
+            lam.append(np.full(n, cfg.lambda_u))
+            ng += n
+            self._b_parts.append(("du", nu_))
+        if cfg.lambda_a > 0 and n >= 2:  # lambda_a ||a_k||_inf, a in units of y / dt^2
+            D2 = (np.eye(n, k=-1) - 2.0 * np.eye(n) + np.eye(n, k=1))[: n - 1]
+            Aa = np.zeros(((n - 1) * p, rf))
+            Aa[:, iy] = np.kron(D2, np.eye(p))
+            A_rows.append(Aa)
+            grp.append(ng + np.repeat(np.arange(n - 1), p))
+            lam.append(np.full(n - 1, cfg.lambda_a / cfg.dt**2))
+            ng += n - 1
+            self._b_parts.append(("acc", (n - 1) * p))
+        A = np.vstack(A_rows) if A_rows else np.zeros((0, rf))
+        lo, hi = np.full(rf, -np.inf), np.full(rf, np.inf)
+        lo[iu], hi[iu] = np.tile(self.u_min, n), np.tile(self.u_max, n)
+        lo[iy], hi[iy] = np.tile(self.y_min, n), np.tile(self.y_max, n)
+        blocks = [b for b in (slice(0, ny), iu, iy) if b.stop > b.start]
+        self._qp = CondensedQP(
+            Z,
+            re,
+            P,
+            A,
+            np.concatenate(grp) if grp else np.zeros(0, int),
+            np.concatenate(lam) if lam else np.zeros(0),
+            lo,
+            hi,
+            cfg.lambda_g,
+            blocks=blocks,
+        )
+        self._dense = dict(hard=hard, soft=soft, ny=ny)
+
+    def _dense_vectors(self, u_ini, y_ini, r) -> QPVectors:
+        m, p, n = self.m, self.p, self.config.n
+        ny = self._dense["ny"]
+        q = np.zeros(self._qp.rf)
+        q[ny + n * m :] = -2.0 * (r @ self.Q).reshape(-1)
+        b = []
+        for kind, size in self._b_parts:
+            part = np.zeros(size)
+            if kind == "sigma":
+                part[:] = y_ini.reshape(-1)
+            elif kind == "du":
+                part[:m] = u_ini[-1]
+            else:
+                part[:p] = -y_ini[-1]
+            b.append(part)
+        b0 = [u_ini.reshape(-1)] + ([y_ini.reshape(-1)] if self._dense["hard"] else [])
+        return QPVectors(
+            q=q,
+            b=np.concatenate(b) if b else np.zeros(0),
+            b0=np.concatenate(b0),
+            const=float(np.einsum("ki,ij,kj->", r, self.Q, r)),
+        )
+
+    def _solve_dense(self, u_ini, y_ini, r) -> DeePCSolution:
+        cfg, n, m, p, t = self.config, self.config.n, self.m, self.p, self.config.t_ini
+        v = self._dense_vectors(u_ini, y_ini, r)
+        t0 = time.perf_counter()
+        res = self._qp.solve(v, time_limit=cfg.time_limit)
+        solve_time = time.perf_counter() - t0
+        g = res.g
+        info = {
+            "face_solves": res.face_solves,
+            "gap": res.gap,
+            "infeasibility": self._qp.infeasibility(g, v),
+            **res.info,
+        }
+        if res.status == "failed" or not np.all(np.isfinite(g)):
+            return self._failed(solve_time, res.iterations + res.face_solves, info)
+        uu = np.clip((self.data.Uf @ g).reshape(n, m), self.u_min, self.u_max)
+        yy = (self.data.Yf @ g).reshape(n, p)
+        sigma = (self.data.Yp @ g).reshape(t, p) - y_ini
+        if self._dense["hard"]:
+            sigma = np.zeros((t, p)) if res.status == "solved" else sigma
+        return DeePCSolution(
+            u=uu,
+            y=yy,
+            g=g.copy(),
+            sigma=sigma,
+            cost=self.cost_of(u_ini, y_ini, r, g, uu, yy, sigma),
+            status=res.status,
+            solve_time=solve_time,
+            iterations=res.iterations + res.face_solves,
+            info=info,
+        )
+
+    def _failed(self, solve_time, iterations, info, status="failed"):
+        n, m, p, t = self.config.n, self.m, self.p, self.config.t_ini
+        return DeePCSolution(
+            u=np.zeros((n, m)),
+            y=np.full((n, p), np.nan),
+            g=np.full(self.data.columns, np.nan),
+            sigma=np.full((t, p), np.nan),
+            cost=math.inf,
+            status=status,
+            solve_time=solve_time,
+            iterations=iterations,
+            info=info,
+        )
+
+    def _build(self):
+        cfg, d = self.config, self.data
+        m, p, n, t, c = self.m, self.p, cfg.n, cfg.t_ini, d.columns
+        use_sigma = cfg.lambda_y != math.inf
+        use_ts = use_sigma and cfg.lambda_y > 0
+        use_tg = cfg.lambda_g > 0
+        use_su = cfg.lambda_u > 0
+        use_sa = cfg.lambda_a > 0 and n >= 2
+        sizes = [
+            ("g", c),
+            ("u", n * m),
+            ("y", n * p),
+            ("sigma", t * p if use_sigma else 0),
+            ("tg", c if use_tg else 0),
+            ("ts", t * p if use_ts else 0),
+            ("su", n if use_su else 0),
+            ("sa", n - 1 if use_sa else 0),
+        ]
+        self._sl, off = {}, 0
+        for name, size in sizes:
+            self._sl[name] = slice(off, off + size)
+            off += size
+        nx = off
+        self._nx = nx
+
+        def cols(name, block):
+            """Place `block` (rows x var-size) into the columns of variable `name`."""
+            s = self._sl[name]
+            block = sp.csc_matrix(block)
+            left = sp.csc_matrix((block.shape[0], s.start))
+            right = sp.csc_matrix((block.shape[0], nx - s.stop))
+            return sp.hstack([left, block, right], format="csc")
+
+        rows, lo, hi = [], [], []
+        self._rows = {}
+
+        def add(name, A, lower, upper):
+            start = sum(r.shape[0] for r in rows)
+            rows.append(sp.csc_matrix(A))
+            lo.append(np.broadcast_to(lower, (A.shape[0],)).astype(float))
+            hi.append(np.broadcast_to(upper, (A.shape[0],)).astype(float))
+            self._rows[name] = slice(start, start + A.shape[0])
+
+        I = sp.identity
+        # Data equations.
+        add("Up", cols("g", d.Up), 0.0, 0.0)
+        yp = cols("g", d.Yp)
+        if use_sigma:
+            yp = yp - cols("sigma", I(t * p))
+        add("Yp", yp, 0.0, 0.0)
+        add("Uf", cols("g", d.Uf) - cols("u", I(n * m)), 0.0, 0.0)
+        add("Yf", cols("g", d.Yf) - cols("y", I(n * p)), 0.0, 0.0)
+        # Bounds.
+        add("ubox", cols("u", I(n * m)), np.tile(self.u_min, n), np.tile(self.u_max, n))
+        if self._has_y_bounds:
+            add("ybox", cols("y", I(n * p)), np.tile(self.y_min, n), np.tile(self.y_max, n))
+        # ||g||_1 and ||sigma||_1 epigraphs.
+        if use_tg:
+            add("tg_hi", cols("g", I(c)) - cols("tg", I(c)), -np.inf, 0.0)
+            add("tg_lo", cols("g", I(c)) + cols("tg", I(c)), 0.0, np.inf)
+        if use_ts:
+            add("ts_hi", cols("sigma", I(t * p)) - cols("ts", I(t * p)), -np.inf, 0.0)
+            add("ts_lo", cols("sigma", I(t * p)) + cols("ts", I(t * p)), 0.0, np.inf)
+        # sum_k lambda_u ||du_k||_inf: -s_k <= du_k,i <= s_k.
+        if use_su:
+            D = sp.kron(sp.eye(n) - sp.eye(n, k=-1), sp.eye(m))
+            S = sp.kron(sp.eye(n), np.ones((m, 1)))
+            add("su_hi", cols("u", D) - cols("su", S), -np.inf, 0.0)
+            add("su_lo", cols("u", D) + cols("su", S), 0.0, np.inf)
+        # sum_k lambda_a ||a_k||_inf with dt^2 a_k = second difference of y.
+        if use_sa:
+            diff2 = sp.diags([1.0, -2.0, 1.0], [-1, 0, 1], shape=(n, n)).tolil()
+            diff2 = sp.csr_matrix(diff2[: n - 1])  # row k: y_{k-1} - 2 y_k + y_{k+1}
+            Dy = sp.kron(diff2, sp.eye(p))
+            S = sp.kron(sp.eye(n - 1), np.ones((p, 1))) * cfg.dt**2
+            add("sa_hi", cols("y", Dy) - cols("sa", S), -np.inf, 0.0)
+            add("sa_lo", cols("y", Dy) + cols("sa", S), 0.0, np.inf)
+
+        A = sp.vstack(rows, format="csc")
+        self._l0, self._u0 = np.concatenate(lo), np.concatenate(hi)
+        P = sp.lil_matrix((nx, nx))
+        P[self._sl["u"], self._sl["u"]] = sp.kron(sp.eye(n), 2.0 * self.R)
+        P[self._sl["y"], self._sl["y"]] = sp.kron(sp.eye(n), 2.0 * self.Q)
+        P = sp.csc_matrix(P)
+        q0 = np.zeros(nx)
+        q0[self._sl["tg"]] = cfg.lambda_g
+        q0[self._sl["ts"]] = cfg.lambda_y if use_ts else 0.0
+        q0[self._sl["su"]] = cfg.lambda_u
+        q0[self._sl["sa"]] = cfg.lambda_a
+        self._q0 = q0
+        self._A, self._P = A, P
+        settings = dict(
+            eps_abs=cfg.eps_abs,
+            eps_rel=cfg.eps_rel,
+            max_iter=int(cfg.max_iter),
+            polishing=cfg.polish,
+            polish_refine_iter=10,
+            warm_starting=cfg.warm_start,
+            adaptive_rho_interval=25,  # iteration-based, so results are deterministic
+            verbose=cfg.verbose,
+        )
+        if cfg.time_limit:
+            settings["time_limit"] = float(cfg.time_limit)
+        self._solver = osqp.OSQP()
+        self._solver.setup(sp.triu(P, format="csc"), q0, A, self._l0, self._u0, **settings)
+        self._flags = dict(sigma=use_sigma, ts=use_ts, tg=use_tg, su=use_su, sa=use_sa)
+
+    # --- per-step data -------------------------------------------------------------------
+    def _check_inputs(self, u_ini, y_ini, r):
+        t, n, m, p = self.config.t_ini, self.config.n, self.m, self.p
+        out = []
+        for name, a, shape in (
+            ("u_ini", u_ini, (t, m)),
+            ("y_ini", y_ini, (t, p)),
+            ("r", r, (n, p)),
+        ):
+            a = np.asarray(a, dtype=float)
+            if a.shape != shape:
+                if a.size == shape[0] * shape[1] and a.ndim == 1:
+                    a = a.reshape(shape)
+                else:
+                    raise ValueError(f"{name} must have shape {shape}, got {a.shape}")
+            if not np.all(np.isfinite(a)):
+                raise ValueError(f"{name} contains NaN or inf")
+            out.append(a)
+        return out
+
+    def _vectors(self, u_ini, y_ini, r):
+        l, u = self._l0.copy(), self._u0.copy()
+        rw = self._rows
+        l[rw["Up"]] = u[rw["Up"]] = u_ini.reshape(-1)
+        l[rw["Yp"]] = u[rw["Yp"]] = y_ini.reshape(-1)
+        if self._flags["su"]:
+            m = self.m
+            u[rw["su_hi"].start : rw["su_hi"].start + m] = u_ini[-1]
+            l[rw["su_lo"].start : rw["su_lo"].start + m] = u_ini[-1]
+        if self._flags["sa"]:
+            p = self.p
+            u[rw["sa_hi"].start : rw["sa_hi"].start + p] = -y_ini[-1]
+            l[rw["sa_lo"].start : rw["sa_lo"].start + p] = -y_ini[-1]
+        q = self._q0.copy()
+        q[self._sl["y"]] = -2.0 * (r @ self.Q).reshape(-1)
+        return q, l, u
+
+    def _shifted(self, x: np.ndarray) -> np.ndarray:
+        """Previous solution advanced one step: the natural guess for the next problem."""
+        x = x.copy()
+        g = x[self._sl["g"]]
+        gs = np.zeros_like(g)
+        start = 0
+        L = self.config.t_ini + self.config.n
+        for T in self.data.window_lengths or (self.data.columns + L - 1,):
+            cnt = T - L + 1
+            gs[start + 1 : start + cnt] = g[start : start + cnt - 1]
+            start += cnt
+        if start != g.size:  # window lengths unknown or inconsistent: plain warm start
+            return x
+        x[self._sl["g"]] = gs
+        for name, width in (("u", self.m), ("y", self.p)):
+            v = x[self._sl[name]]
+            x[self._sl[name]] = np.concatenate([v[width:], v[-width:]])
+        return x
+
+    def reset(self):
+        """Forget the previous solution (e.g. after a pause): the next solve starts cold."""
+        self._prev = None
+
+    # --- the objective -------------------------------------------------------------------
+    def cost_of(self, u_ini, y_ini, r, g, u, y, sigma=None) -> float:
+        """Value of the section-4 objective at (g, u, y, sigma); no 1/2, r'Qr included."""
+        cfg = self.config
+        u_ini, y_ini, r = (np.asarray(a, dtype=float) for a in (u_ini, y_ini, r))
+        u = np.asarray(u, dtype=float).reshape(cfg.n, self.m)
+        y = np.asarray(y, dtype=float).reshape(cfg.n, self.p)
+        e = y - r
+        cost = float(np.einsum("ki,ij,kj->", e, self.Q, e) + np.einsum("ki,ij,kj->", u, self.R, u))
+        if cfg.lambda_u > 0:
+            du = np.diff(np.vstack([u_ini[-1:], u]), axis=0)
+            cost += cfg.lambda_u * float(np.abs(du).max(axis=1).sum())
+        if cfg.lambda_a > 0 and cfg.n >= 2:
+            yy = np.vstack([y_ini[-1:], y])
+            a = (yy[2:] - 2 * yy[1:-1] + yy[:-2]) / cfg.dt**2
+            cost += cfg.lambda_a * float(np.abs(a).max(axis=1).sum())
+        if cfg.lambda_g > 0:
+            cost += cfg.lambda_g * float(np.abs(g).sum())
+        if cfg.lambda_y != math.inf and cfg.lambda_y > 0 and sigma is not None:
+            cost += cfg.lambda_y * float(np.abs(sigma).sum())
+        return cost
+
+    # --- solve ---------------------------------------------------------------------------
+    def solve(self, u_ini, y_ini, r) -> DeePCSolution:
+        """Solve (6.3) for the past u_ini (t_ini, m), y_ini (t_ini, p) and reference r (n, p)."""
+        u_ini, y_ini, r = self._check_inputs(u_ini, y_ini, r)
+        if self.config.solver != "osqp":
+            return self._solve_dense(u_ini, y_ini, r)
+        q, l, u = self._vectors(u_ini, y_ini, r)
+        t0 = time.perf_counter()
+        self._solver.update(q=q, l=l, u=u)
+        if self.config.warm_start and self._prev is not None:
+            self._solver.warm_start(x=self._shifted(self._prev[0]), y=self._prev[1])
+        res = self._solver.solve(raise_error=False)
+        solve_time = time.perf_counter() - t0
+        status = _OSQP_STATUS.get(res.info.status_val, "failed")
+        x = np.asarray(res.x, dtype=float)
+        info = {
+            "osqp_status": res.info.status,
+            "prim_res": float(res.info.prim_res),
+            "dual_res": float(res.info.dual_res),
+            "rho": float(res.info.rho_estimate),
+            "polished": int(res.info.status_polish) == 1,
+        }
+        n, m, p, t = self.config.n, self.m, self.p, self.config.t_ini
+        if x.shape != (self._nx,) or not np.all(np.isfinite(x)) or status == "infeasible":
+            self._prev = None
+            nan = np.full
+            return DeePCSolution(
+                u=np.zeros((n, m)),
+                y=nan((n, p), np.nan),
+                g=nan(self.data.columns, np.nan),
+                sigma=nan((t, p), np.nan),
+                cost=math.inf,
+                status="infeasible" if status == "infeasible" else "failed",
+                solve_time=solve_time,
+                iterations=int(res.info.iter),
+                info=info,
+            )
+        self._prev = (x.copy(), np.asarray(res.y, dtype=float).copy())
+        g = x[self._sl["g"]]
+        uu = np.clip(x[self._sl["u"]].reshape(n, m), self.u_min, self.u_max)
+        yy = x[self._sl["y"]].reshape(n, p)
+        if self._flags["sigma"]:
+            sigma = x[self._sl["sigma"]].reshape(t, p)
+        else:
+            sigma = (self.data.Yp @ g).reshape(t, p) - y_ini
+        return DeePCSolution(
+            u=uu,
+            y=yy,
+            g=g.copy(),
+            sigma=sigma,
+            cost=self.cost_of(u_ini, y_ini, r, g, uu, yy, sigma),
+            status=status,
+            solve_time=solve_time,
+            iterations=int(res.info.iter),
+            info=info,
+        )

@@ -1,0 +1,143 @@
+"""The dense DeePC solver (qp_dense): exact against the independent Clarabel oracle on
+random instances that exercise every term, the deadline path, determinism, and the OSQP
+formulation still selectable for comparison."""
+
+import math
+
+import numpy as np
+import pytest
+from deepc_reference import solve_reference
+
+from deepc_ros.core.deepc import DeePC, DeePCConfig
+from deepc_ros.core.hankel import HankelData
+
+
+def _lti_instance(seed, m=2, p=2, nx=4, T=60, t_ini=4, n=6, noise=0.01):
+    """Random stable LTI data (with output noise, so sigma is needed) and a reference."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(nx, nx))
+    A *= 0.9 / max(abs(np.linalg.eigvals(A)))
+    B, C = rng.normal(size=(nx, m)), rng.normal(size=(p, nx))
+    u = rng.normal(size=(T, m))
+    x, y = np.zeros(nx), np.zeros((T, p))
+    for k in range(T):
+        y[k] = C @ x
+        x = A @ x + B @ u[k]
+    y += noise * rng.normal(size=y.shape)
+    data = HankelData.from_trajectories(u, y, t_ini, n, dt=0.05)
+    r = np.tile(rng.uniform(1.0, 2.0, size=p), (n, 1))
+    return data, u[-t_ini:], y[-t_ini:], r
+
+
+def _config(**kw):
+    args = dict(
+        t_ini=4,
+        n=6,
+        dt=0.05,
+        Q=[10.0, 5.0],
+        R=np.array([[1.0, 0.2], [0.2, 2.0]]),
+        lambda_g=2.0,
+        lambda_y=5.0,
+        lambda_u=0.2,
+        lambda_a=1e-2,
+        u_min=-0.5,
+        u_max=0.5,
+    )
+    args.update(kw)
+    return DeePCConfig(**args)
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_dense_solver_is_exact_on_random_instances(seed):
+    data, u_ini, y_ini, r = _lti_instance(seed)
+    ctrl = DeePC(data, _config())
+    sol = ctrl.solve(u_ini, y_ini, r)
+    assert sol.status == "solved"
+    ref_cost, ref_u, _, _ = solve_reference(
+        data, ctrl.config, ctrl.Q, ctrl.R, u_ini, y_ini, r, ctrl.u_min, ctrl.u_max
+    )
+    assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
+    np.testing.assert_allclose(sol.u, ref_u, atol=1e-3)
+    # every term of (6.3) is in play: input bounds active, sigma nonzero, both inf-norms > 0
+    assert np.any(np.isclose(np.abs(sol.u), 0.5, atol=1e-7)), "no active input bound"
+    assert np.abs(sol.sigma).sum() > 1e-4, "sigma is zero"
+    du = np.diff(np.vstack([u_ini[-1:], sol.u]), axis=0)
+    assert np.abs(du).max() > 1e-4
+    # the returned plan is the data equations' trajectory, inside the bounds
+    np.testing.assert_allclose(data.Uf @ sol.g, sol.u.reshape(-1), atol=1e-9)
+    np.testing.assert_allclose(data.Up @ sol.g, u_ini.reshape(-1), atol=1e-9)
+    assert np.all(np.abs(sol.u) <= 0.5)
+
+
+@pytest.mark.parametrize(
+    "kw",
+    [
+        dict(lambda_y=math.inf, lambda_g=0.5),  # hard sigma = 0 (4.7)
+        dict(lambda_y=0.0),  # sigma free
+        dict(lambda_u=0.0, lambda_a=0.0),  # no inf-norm terms
+        dict(y_min=0.0, y_max=1.3),  # output bounds
+    ],
+)
+def test_dense_solver_is_exact_for_each_variant_of_the_problem(kw):
+    data, u_ini, y_ini, r = _lti_instance(3, T=90 if kw.get("lambda_y") == math.inf else 60)
+    ctrl = DeePC(data, _config(**kw))
+    sol = ctrl.solve(u_ini, y_ini, r)
+    assert sol.ok
+    ref_cost, *_ = solve_reference(
+        data,
+        ctrl.config,
+        ctrl.Q,
+        ctrl.R,
+        u_ini,
+        y_ini,
+        r,
+        ctrl.u_min,
+        ctrl.u_max,
+        ctrl.y_min if "y_min" in kw else None,
+        ctrl.y_max if "y_max" in kw else None,
+    )
+    assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
+    if "y_min" in kw:
+        assert np.all(sol.y >= -1e-6) and np.all(sol.y <= 1.3 + 1e-6)
+
+
+def test_deadline_returns_a_finite_best_iterate_with_status_time_limit():
+    data, u_ini, y_ini, r = _lti_instance(1, T=120, t_ini=6, n=10)
+    cfg = _config(t_ini=6, n=10, time_limit=1e-5)
+    ctrl = DeePC(data, cfg)
+    sol = ctrl.solve(u_ini, y_ini, r)
+    assert sol.status == "time_limit"
+    assert not sol.ok  # the caller falls back (control_loop uses the previous plan)
+    assert np.all(np.isfinite(sol.u)) and np.all(np.abs(sol.u) <= 0.5)
+    assert np.all(np.isfinite(sol.g)) and np.all(np.isfinite(sol.y))
+    assert math.isfinite(sol.cost)
+    assert sol.solve_time < 0.5
+    # with a generous budget the same controller solves the same instance
+    ctrl.config.time_limit = 5.0
+    assert ctrl.solve(u_ini, y_ini, r).status == "solved"
+
+
+def test_dense_solver_is_deterministic():
+    data, u_ini, y_ini, r = _lti_instance(4)
+    a = DeePC(data, _config()).solve(u_ini, y_ini, r)
+    ctrl = DeePC(data, _config())
+    b = ctrl.solve(u_ini, y_ini, r)
+    c = ctrl.solve(u_ini, y_ini, r)  # no hidden state between calls
+    for s in (b, c):
+        assert s.status == a.status
+        assert np.array_equal(s.u, a.u) and np.array_equal(s.g, a.g)
+        assert s.cost == a.cost and s.iterations == a.iterations
+
+
+def test_osqp_formulation_stays_selectable_and_agrees():
+    data, u_ini, y_ini, r = _lti_instance(2)
+    dense = DeePC(data, _config()).solve(u_ini, y_ini, r)
+    osqp = DeePC(data, _config(solver="osqp", max_iter=100000)).solve(u_ini, y_ini, r)
+    assert osqp.ok and "osqp_status" in osqp.info
+    assert dense.cost <= osqp.cost + 1e-6 * dense.cost
+    assert abs(osqp.cost - dense.cost) <= 1e-3 * dense.cost
+
+
+def test_unknown_solver_is_rejected_by_name():
+    with pytest.raises(ValueError, match="solver must be one of dense, osqp"):
+        DeePCConfig(solver="cvxpy")
