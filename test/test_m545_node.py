@@ -209,3 +209,20 @@ def test_command_velocities_by_name_and_order():
     )
     with pytest.raises(ValueError, match="3 values, expected 4"):
         command_velocities(Float64MultiArray(data=[1.0, 2.0, 3.0]))
+
+
+def test_float64_multi_array_with_one_value_per_active_joint():
+    """ros2_control style: a 2-DOF consumer sends [boom, dipper] only; others stay closed."""
+    import numpy as np
+    from std_msgs.msg import Float64MultiArray
+
+    from deepc_ros.nodes.common import command_velocities
+
+    msg = Float64MultiArray()
+    msg.data = [0.1, -0.2]
+    np.testing.assert_array_equal(
+        command_velocities(msg, active=("boom", "dipper")), [0.1, -0.2, 0.0, 0.0]
+    )
+    with pytest.raises(ValueError, match="expected 4 or 2"):
+        msg.data = [0.1, 0.2, 0.3]
+        command_velocities(msg, active=("boom", "dipper"))

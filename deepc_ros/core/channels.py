@@ -6,6 +6,13 @@ from __future__ import annotations
 JOINT_NAMES: tuple[str, ...] = ("boom", "dipper", "telescope", "shovel")
 #: Units of the joint positions; velocities are the same per second.
 JOINT_UNITS: dict[str, str] = {"boom": "rad", "dipper": "rad", "telescope": "m", "shovel": "rad"}
+#: Joint ranges of the M545 arm (DESIGN.md section 7; telescope stroke in m, others in rad).
+JOINT_LIMITS: dict[str, tuple[float, float]] = {
+    "boom": (-0.1, 1.28),
+    "dipper": (-1.1, 1.0),
+    "telescope": (0.0, 1.77),
+    "shovel": (-2.3, 0.64),
+}
 #: Shovel contact point coordinates in the cabin frame (x forward, z up).
 POINT_NAMES: tuple[str, ...] = ("x", "z")
 POINT_UNITS: dict[str, str] = {"x": "m", "z": "m"}

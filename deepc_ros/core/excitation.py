@@ -32,15 +32,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from deepc_ros.core.channels import ACTIVE_JOINTS, JOINT_NAMES
+from deepc_ros.core.channels import ACTIVE_JOINTS, JOINT_LIMITS, JOINT_NAMES
+from deepc_ros.core.reference import smoothstep as smootherstep
 
-#: Joint ranges of the M545 arm (DESIGN.md section 7; telescope stroke in m).
-JOINT_LIMITS: dict[str, tuple[float, float]] = {
-    "boom": (-0.1, 1.28),
-    "dipper": (-1.1, 1.0),
-    "telescope": (0.0, 1.77),
-    "shovel": (-2.3, 0.64),
-}
 #: Default velocity amplitude of the excitation per joint (rad/s, m/s for the telescope).
 DEFAULT_AMPLITUDE: dict[str, float] = {
     "boom": 0.08,
@@ -74,12 +68,6 @@ def _per_joint(value, joints, name: str) -> np.ndarray:
     if not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} must be finite, got {arr.tolist()}")
     return arr
-
-
-def smootherstep(s):
-    """C2 ramp 0 -> 1 on s in [0, 1] (6s^5 - 15s^4 + 10s^3), clipped outside."""
-    s = np.clip(s, 0.0, 1.0)
-    return s * s * s * (s * (6.0 * s - 15.0) + 10.0)
 
 
 def box_guard(q, u, lower, upper, margin, return_speed):

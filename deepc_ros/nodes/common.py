@@ -75,11 +75,12 @@ def make_point(xz, stamp, frame_id: str = "cabin") -> PointStamped:
     return msg
 
 
-def command_velocities(msg, names=JOINT_NAMES) -> np.ndarray:
+def command_velocities(msg, names=JOINT_NAMES, active=None) -> np.ndarray:
     """Joint velocity vector in `names` order from a command message.
 
     JointState: matched by joint name; joints the message omits are 0 (valve closed).
-    Float64MultiArray: exactly len(names) values in `names` order.
+    Float64MultiArray: len(names) values in `names` order, or (ros2_control forward-command
+    style) one value per `active` joint, in `active` order; the other joints get 0.
     ValueError naming the problem: unknown joint name, wrong length, non-finite value.
     """
     if isinstance(msg, JointState):
@@ -93,9 +94,15 @@ def command_velocities(msg, names=JOINT_NAMES) -> np.ndarray:
                 raise ValueError(f"command for unknown joint '{name}'")
             out[list(names).index(name)] = value
     elif isinstance(msg, Float64MultiArray):
-        if len(msg.data) != len(names):
-            raise ValueError(f"command has {len(msg.data)} values, expected {len(names)}")
-        out = np.array(msg.data, dtype=float)
+        if len(msg.data) == len(names):
+            out = np.array(msg.data, dtype=float)
+        elif active is not None and len(msg.data) == len(active):
+            out = np.zeros(len(names))
+            for name, value in zip(active, msg.data, strict=True):
+                out[list(names).index(name)] = value
+        else:
+            expected = f"{len(names)}" + (f" or {len(active)}" if active is not None else "")
+            raise ValueError(f"command has {len(msg.data)} values, expected {expected}")
     else:
         raise ValueError(f"unsupported command message type {type(msg).__name__}")
     if not np.all(np.isfinite(out)):

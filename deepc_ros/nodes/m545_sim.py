@@ -31,7 +31,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 from std_srvs.srv import Trigger
 
-from deepc_ros.core.channels import JOINT_NAMES
+from deepc_ros.core.channels import ACTIVE_JOINTS, JOINT_NAMES
 from deepc_ros.nodes.common import (
     command_type,
     command_velocities,
@@ -205,7 +205,7 @@ class M545SimNode(Node):
 
     def _on_command(self, msg) -> None:
         try:
-            cmd = command_velocities(msg)
+            cmd = command_velocities(msg, active=ACTIVE_JOINTS[self.sim.params.dof])
         except ValueError as err:
             self.get_logger().warning(
                 f"rejected joint velocity command ({err}): using zero", throttle_duration_sec=5.0

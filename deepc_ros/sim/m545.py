@@ -56,6 +56,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pymunk
 
+from deepc_ros.core.channels import JOINT_LIMITS as _JOINT_LIMITS
 from deepc_ros.core.channels import JOINT_NAMES
 
 # --- geometry (m, rad), cabin frame -----------------------------------------------------------
@@ -66,7 +67,7 @@ TELESCOPE_TO_SHOVEL = 0.53  # telescope end -> shovel joint
 SHOVEL_LENGTH = 0.9  # shovel joint -> contact point
 DIPPER_OFFSET = math.pi / 2  # dipper line angle = q1 + q2 - DIPPER_OFFSET
 #: Joint ranges (lower, upper): rad, rad, m, rad.
-JOINT_LIMITS = ((-0.1, 1.28), (-1.1, 1.0), (0.0, 1.77), (-2.3, 0.64))
+JOINT_LIMITS = tuple(_JOINT_LIMITS[name] for name in JOINT_NAMES)  # in JOINT_NAMES order
 #: Shovel point of `nominal_pose()` with the default frozen joints [m, cabin frame].
 NOMINAL_SHOVEL_XZ = (5.5, 0.5)
 #: A circle (centre [m], radius [m]) well inside the default 2-DOF workspace.

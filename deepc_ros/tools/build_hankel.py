@@ -421,6 +421,8 @@ def build_from_series(
     scores = fit.combine(feats, coverage_radius, inputs)
     meta = {
         "tool": "build_hankel",
+        # row k pairs the measurement of tick k with the command answering it (control_loop)
+        "pairing": "same",
         "sources": [str(s) for s in sources],
         "windows": [w.describe() for w in aligned],
         "window_selection": selection,
