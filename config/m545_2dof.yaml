@@ -1,0 +1,65 @@
+# deepc_controller for the M545 with boom and dipper active (2-DOF), telescope and shovel frozen.
+# Use: deepc_controller --ros-args --params-file config/m545_2dof.yaml -p hankel_file:=FILE.npz
+# Doubles keep a decimal point (rclpy refuses 1 for a double parameter); .inf is infinity.
+# t_ini, n, dt, joints (= artifact inputs) and outputs must match the Hankel artifact, or
+# configure fails naming the field. Values below are the ones the closed-loop test tracks a
+# 0.5 m circle with on the simulator (c_prec < 0.10 m, test/test_deepc_controller.py).
+deepc_controller:
+  ros__parameters:
+    # Configure and activate at start-up (unattended runs); false: drive the lifecycle.
+    autostart: false
+    # Hankel artifact written by build_hankel (required).
+    hankel_file: ""
+    # Active joints = DeePC inputs, in command order (JointState names / array order).
+    joints: [boom, dipper]
+    # DeePC outputs: shovel x and z in the cabin frame (required) and optionally joint angles;
+    # a joint output has no Cartesian reference and is held at its current value.
+    outputs: [x, z]
+    # Command message: joint_state (names + velocities) or float64_multi_array (joints order,
+    # the ros2_control forward-command convention).
+    command_format: joint_state
+    # Row convention of the artifact: same = y_k measured before u_k acts (build_hankel);
+    # next = y_k measured one period after u_k (data recorded as y_k = sim.step(u_k)).
+    pairing: same
+
+    # --- DeePC (thesis eq. 6.3; DeePCConfig fields of the same name) ---
+    t_ini: 20          # past horizon [periods]; the thesis needed >= 25 on the real machine
+    n: 20              # prediction horizon [periods]
+    dt: 0.05           # control period [s] (20 Hz)
+    Q: [1000.0]        # output weight, one value (times I) or one per output
+    R: [1.0]           # input weight, one value or one per joint
+    lambda_g: 30.0     # ||g||_1 regularization (thesis sweet spot ~1000 with real noise)
+    lambda_y: 100000.0 # ||sigma||_1 slack on y_ini (.inf = hard constraint)
+    lambda_u: 10.0     # input slew rate ||du_k||_inf (6.1): smoother commands
+    lambda_a: 10.0     # output acceleration ||a_k||_inf (6.2): less 1-2 Hz chassis motion
+    u_min: [-0.5]      # joint velocity limits [rad/s]; one value or one per joint
+    u_max: [0.5]
+    # y_min: [4.5, -0.5]   # optional output bounds [m], one value or one per output
+    # y_max: [6.5, 1.5]
+    time_limit: 0.04   # solver budget per tick [s] (of the 50 ms period); 0.0 = no deadline
+    # Solver settings (other DeePCConfig fields) keep their package defaults unless set, e.g.
+    # solver: osqp, eps_abs: 1.0e-4, eps_rel: 1.0e-4, max_iter: 4000 (what the tests use).
+
+    # --- safety ---
+    stale_timeout: 0.1     # inputs older than this [s] (2 periods) -> zero command, ERROR
+    max_fallback_ticks: 5  # ticks that may reuse the last plan after a solver time-out/failure
+
+    # --- reference ---
+    reference:
+      type: circle         # circle (built in) or topic (stamped nav_msgs/Path on `reference`)
+      center: [5.5, 0.5]   # [x, z] cabin frame [m]; inside the 2-DOF workspace
+      radius: 0.5          # [m]
+      period: 20.0         # one lap [s]
+      phase: 0.0           # where the lead-in joins the circle [rad]; 0 = +x side of the centre
+      direction: 1         # 1 = counter-clockwise in x-z (x forward, z up), -1 = clockwise
+      lead_in: 5.0         # smooth blend from the shovel's position onto the circle [s]
+    frame_id: cabin        # frame of reference_point
+
+    # --- topics (or remap them) ---
+    topics:
+      joint_states: joint_states
+      shovel_position: shovel_position
+      commands: joint_velocity_commands
+      reference: reference
+      reference_point: reference_point
+      diagnostics: /diagnostics

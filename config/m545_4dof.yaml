@@ -1,0 +1,47 @@
+# deepc_controller for the M545 with all four arm joints active (4-DOF).
+# Use: deepc_controller --ros-args --params-file config/m545_4dof.yaml -p hankel_file:=FILE.npz
+# Doubles keep a decimal point (rclpy refuses 1 for a double parameter); .inf is infinity.
+# t_ini, n, dt, joints (= artifact inputs) and outputs must match the Hankel artifact, or
+# configure fails naming the field. The weights are the thesis's M545 setting (issue 3 sizes:
+# T_ini = N = 25, Q = 1000 I, R = I, lambda_g = 100, lambda_y = 1e5, lambda_u = lambda_a = 10,
+# |u| <= 0.5); a starting point for deepc_tune, not a closed-loop-verified tuning.
+deepc_controller:
+  ros__parameters:
+    autostart: false
+    hankel_file: ""
+    # Active joints = DeePC inputs, in command order.
+    joints: [boom, dipper, telescope, shovel]
+    # Shovel point only; add joint names (e.g. telescope) to weight them through Q.
+    outputs: [x, z]
+    command_format: joint_state   # or float64_multi_array (values in `joints` order)
+    pairing: same                 # build_hankel's row convention (y_k before u_k acts)
+
+    # --- DeePC (thesis eq. 6.3) ---
+    t_ini: 25
+    n: 25
+    dt: 0.05
+    Q: [1000.0]
+    R: [1.0]
+    lambda_g: 100.0
+    lambda_y: 100000.0
+    lambda_u: 10.0
+    lambda_a: 10.0
+    # boom, dipper [rad/s], telescope [m/s], shovel [rad/s]
+    u_min: [-0.5, -0.5, -0.4, -0.8]
+    u_max: [0.5, 0.5, 0.4, 0.8]
+    time_limit: 0.04   # solver budget per tick [s]; 0.0 = no deadline
+
+    # --- safety ---
+    stale_timeout: 0.1
+    max_fallback_ticks: 5
+
+    # --- reference ---
+    reference:
+      type: circle
+      center: [5.5, 0.5]
+      radius: 0.5
+      period: 20.0
+      phase: 0.0
+      direction: 1
+      lead_in: 5.0
+    frame_id: cabin

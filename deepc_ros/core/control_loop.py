@@ -1,0 +1,314 @@
+"""The per-tick decision logic of the DeePC controller, without ROS.
+
+`ControlLoop.tick` is called once per control period with the latest measurement and the
+reference horizon, and always returns a finite command inside the limits, plus a health
+level and message for the diagnostics. It owns
+
+- the T_ini histories: u_ini from the commands actually sent, y_ini from the measurements;
+- the safety rules: stale or non-finite measurements -> zero command, ERROR, history
+  cleared and refilled (automatic recovery); solver 'time_limit' or failure -> the next
+  element of the last good plan for up to `max_fallback_ticks`, then zero and ERROR;
+- the run log from which the run metrics (c_prec, e_max, c_obj, t_solve) are computed.
+
+Pairing of u and y rows: with ``pairing='next'`` row i of (u_ini, y_ini) holds the command
+sent at tick i and the measurement taken one period later (the data convention of
+``y_k = M545Sim.step(u_k)``); the horizon row 0 then predicts the measurement at the next
+tick. With ``pairing='same'`` row i holds the command sent at tick i and the measurement
+taken at tick i (before that command acted), as a bag resampled on the control grid gives
+it; the newest measurement then cannot enter y_ini and horizon row 0 is the current tick.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections import deque
+from dataclasses import dataclass
+
+import numpy as np
+
+from deepc_ros.core import metrics
+
+#: Health levels, numerically equal to diagnostic_msgs/DiagnosticStatus OK, WARN, ERROR.
+OK, WARN, ERROR = 0, 1, 2
+#: Solver statuses whose solution is used.
+GOOD_STATUSES = ("solved", "solved_inaccurate")
+PAIRINGS = ("next", "same")
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    """Sizes, limits and safety settings of the loop (all in physical units, seconds)."""
+
+    m: int
+    p: int
+    t_ini: int
+    n: int
+    dt: float
+    u_min: np.ndarray
+    u_max: np.ndarray
+    stale_timeout: float
+    max_fallback_ticks: int
+    pairing: str = "next"
+
+    def __post_init__(self):
+        for name in ("m", "p", "t_ini", "n"):
+            if int(getattr(self, name)) < 1:
+                raise ValueError(f"{name} must be >= 1, got {getattr(self, name)}")
+        if not (math.isfinite(self.dt) and self.dt > 0.0):
+            raise ValueError(f"dt must be > 0, got {self.dt}")
+        if not (math.isfinite(self.stale_timeout) and self.stale_timeout > 0.0):
+            raise ValueError(f"stale timeout must be > 0 s, got {self.stale_timeout}")
+        if int(self.max_fallback_ticks) < 0:
+            raise ValueError(f"max_fallback_ticks must be >= 0, got {self.max_fallback_ticks}")
+        if self.pairing not in PAIRINGS:
+            raise ValueError(f"pairing must be one of {', '.join(PAIRINGS)}, got {self.pairing}")
+        lo = np.broadcast_to(np.asarray(self.u_min, dtype=float), (self.m,)).copy()
+        hi = np.broadcast_to(np.asarray(self.u_max, dtype=float), (self.m,)).copy()
+        if not (np.all(np.isfinite(lo)) and np.all(np.isfinite(hi))):
+            raise ValueError("velocity limits u_min/u_max must be finite")
+        if np.any(lo > 0.0) or np.any(hi < 0.0):
+            raise ValueError("velocity limits must contain zero (u_min <= 0 <= u_max)")
+        object.__setattr__(self, "u_min", lo)
+        object.__setattr__(self, "u_max", hi)
+
+    @property
+    def horizon_offset(self) -> int:
+        """Periods from the current tick to horizon row 0 (1 for 'next', 0 for 'same')."""
+        return 1 if self.pairing == "next" else 0
+
+
+@dataclass
+class TickResult:
+    """What one tick decided: the command and the health report that goes with it."""
+
+    u: np.ndarray
+    mode: str  # 'filling' | 'waiting' | 'deepc' | 'fallback' | 'stopped'
+    level: int
+    message: str
+    solution: object = None  # the DeePCSolution of this tick's solve, if one ran
+    solve_time: float = float("nan")
+    fallback_count: int = 0
+
+
+def check_artifact(meta: dict, *, inputs, outputs, t_ini: int, n: int, dt: float) -> None:
+    """Refuse (ValueError naming the field) an artifact that does not fit the controller.
+
+    `meta` holds the artifact's ``input_names``, ``output_names``, ``t_ini``, ``n`` and
+    ``dt`` (DESIGN.md section 6); the keyword arguments are the controller's parameters.
+    """
+    checks = (
+        ("input_names", list(inputs), list(meta.get("input_names", []))),
+        ("output_names", list(outputs), list(meta.get("output_names", []))),
+        ("t_ini", int(t_ini), meta.get("t_ini")),
+        ("n", int(n), meta.get("n")),
+    )
+    for field, want, have in checks:
+        if want != have:
+            raise ValueError(f"artifact {field} is {have} but the controller expects {want}")
+    have_dt = meta.get("dt")
+    if not isinstance(have_dt, (int, float)) or not math.isclose(have_dt, dt, rel_tol=1e-9):
+        raise ValueError(f"artifact dt is {have_dt} but the controller expects {dt}")
+
+
+class ControlLoop:
+    """History buffers, staleness checks and the fallback state machine of the controller.
+
+    `solver.solve(u_ini, y_ini, r)` is the DeePC solve (``DeePC``); anything it raises or
+    returns that is not a finite 'solved'/'solved_inaccurate' plan counts as a failure.
+    ``solver.reset()``, when it exists, is called whenever the history restarts, so the
+    next solve does not warm-start from a plan that no longer fits.
+    """
+
+    def __init__(self, solver, config: LoopConfig):
+        self.solver = solver
+        self.cfg = config
+        self._y = deque(maxlen=config.t_ini + 1)
+        self._u = deque(maxlen=config.t_ini)
+        self._plan = None
+        self._fallbacks = 0
+        self._last_t = None
+        self._faulted = False
+        self._tracking = False
+        self.counts = {
+            "ticks": 0,
+            "solves": 0,
+            "fallbacks": 0,
+            "zero_after_fallback": 0,
+            "stale": 0,
+            "non_finite": 0,
+        }
+        self.status_counts: dict[str, int] = {}
+        self._log_points: list[np.ndarray] = []
+        self._log_refs: list[np.ndarray] = []
+        self._log_costs: list[float] = []
+        self._log_solve_times: list[float] = []
+
+    # ------------------------------------------------------------------ state
+    def reset(self) -> None:
+        """Forget history and plan (the next T_ini ticks refill with zero commands)."""
+        self._y.clear()
+        self._u.clear()
+        self._plan = None
+        self._fallbacks = 0
+        reset = getattr(self.solver, "reset", None)
+        if callable(reset):
+            reset()
+
+    @property
+    def history_ready(self) -> bool:
+        """True when u_ini and y_ini can be formed."""
+        need_y = self.cfg.t_ini if self.cfg.pairing == "next" else self.cfg.t_ini + 1
+        return len(self._u) >= self.cfg.t_ini and len(self._y) >= need_y
+
+    @property
+    def zero(self) -> np.ndarray:
+        """The zero command (m,)."""
+        return np.zeros(self.cfg.m)
+
+    def initial_conditions(self) -> tuple[np.ndarray, np.ndarray]:
+        """(u_ini, y_ini), oldest row first, from the buffers (history must be ready)."""
+        t_ini = self.cfg.t_ini
+        u = np.array(self._u)[-t_ini:]
+        y = np.array(self._y)
+        y = y[-t_ini:] if self.cfg.pairing == "next" else y[-t_ini - 1 : -1]
+        return u, y
+
+    # ------------------------------------------------------------------- tick
+    def tick(self, t: float, y, y_time, r, *, point=None, point_ref=None) -> TickResult:
+        """Decide the command for the tick at time `t` (s).
+
+        `y` (p,) is the latest measurement of the outputs, `y_time` the time it was taken or
+        received (the oldest over the topics it is built from; None if one never arrived),
+        `r` (n, p) the reference horizon or None if there is no reference yet. `point` and
+        `point_ref` (shovel x, z and the reference for it now) go into the run log only.
+        """
+        self.counts["ticks"] += 1
+        if self._last_t is not None and t < self._last_t:
+            self.reset()  # the clock jumped back (simulation reset): old history is void
+        self._last_t = t
+        res = self._decide(t, y, y_time, r)
+        u = np.clip(np.asarray(res.u, dtype=float), self.cfg.u_min, self.cfg.u_max)
+        if not np.all(np.isfinite(u)):  # unreachable by construction; a last guard
+            u = self.zero
+            res.level, res.message = ERROR, "non-finite command replaced by zero"
+        res.u = u
+        if self._y:  # after a fault the history restarts with the next fresh measurement
+            self._u.append(u.copy())
+        self._log(res, point, point_ref)
+        return res
+
+    def _decide(self, t, y, y_time, r) -> TickResult:
+        cfg = self.cfg
+        age = math.inf if y_time is None else t - y_time
+        if age > cfg.stale_timeout + 1e-6 * cfg.dt:
+            self.counts["stale"] += 1
+            return self._fault(
+                "no measurement yet" if y_time is None else f"stale inputs: {age:.3f} s old"
+            )
+        y = np.asarray(y, dtype=float).reshape(-1)
+        if y.shape != (cfg.p,) or not np.all(np.isfinite(y)):
+            self.counts["non_finite"] += 1
+            return self._fault("non-finite or incomplete measurement")
+        self._y.append(y.copy())
+        recovering = self._faulted
+        if not self.history_ready:
+            need = cfg.t_ini
+            level = WARN if recovering else OK
+            what = "recovering, filling" if recovering else "filling"
+            msg = f"{what} history {min(len(self._u), need)}/{need}"
+            return TickResult(self.zero, "filling", level, msg)
+        if r is None:
+            return TickResult(self.zero, "waiting", WARN, "no reference yet")
+        self._faulted = False
+        self._tracking = True
+        return self._solve(r)
+
+    def _fault(self, message: str) -> TickResult:
+        """Zero command and ERROR; the history restarts from the next fresh measurement."""
+        self.reset()
+        self._faulted = True
+        return TickResult(self.zero, "stopped", ERROR, message + " -> zero command")
+
+    def _solve(self, r) -> TickResult:
+        cfg = self.cfg
+        u_ini, y_ini = self.initial_conditions()
+        start = time.perf_counter()
+        sol, status, error = None, "failed", ""
+        try:
+            sol = self.solver.solve(u_ini, y_ini, np.asarray(r, dtype=float))
+            status = str(sol.status)
+        except Exception as exc:  # a solver crash must not stop the commands
+            error = f": {type(exc).__name__}: {exc}"
+        wall = time.perf_counter() - start
+        solve_time = float(getattr(sol, "solve_time", wall))
+        if not math.isfinite(solve_time):
+            solve_time = wall
+        self.counts["solves"] += 1
+        self.status_counts[status] = self.status_counts.get(status, 0) + 1
+        self._log_solve_times.append(solve_time)
+
+        plan = None
+        if sol is not None and status in GOOD_STATUSES:
+            plan = np.asarray(sol.u, dtype=float)
+            if plan.shape != (cfg.n, cfg.m) or not np.all(np.isfinite(plan)):
+                plan, status = None, "non-finite plan"
+        if plan is not None:
+            self._plan = np.clip(plan, cfg.u_min, cfg.u_max)
+            self._fallbacks = 0
+            cost = float(getattr(sol, "cost", float("nan")))
+            if math.isfinite(cost):
+                self._log_costs.append(cost)
+            level = OK if status == "solved" else WARN
+            return TickResult(self._plan[0].copy(), "deepc", level, status, sol, solve_time)
+
+        self._fallbacks += 1
+        can_fall_back = (
+            self._plan is not None
+            and self._fallbacks <= cfg.max_fallback_ticks
+            and self._fallbacks < cfg.n
+        )
+        if can_fall_back:
+            self.counts["fallbacks"] += 1
+            msg = f"solver {status}{error}: fallback to plan step {self._fallbacks}"
+            u = self._plan[self._fallbacks].copy()
+            return TickResult(u, "fallback", WARN, msg, sol, solve_time, self._fallbacks)
+        self._plan = None
+        self.counts["zero_after_fallback"] += 1
+        msg = f"solver {status}{error}: no usable plan -> zero command"
+        return TickResult(self.zero, "stopped", ERROR, msg, sol, solve_time, self._fallbacks)
+
+    # -------------------------------------------------------------------- log
+    def _log(self, res: TickResult, point, point_ref) -> None:
+        if not self._tracking or point is None or point_ref is None:
+            return
+        p = np.asarray(point, dtype=float).reshape(-1)
+        q = np.asarray(point_ref, dtype=float).reshape(-1)
+        if p.shape == q.shape and np.all(np.isfinite(p)) and np.all(np.isfinite(q)):
+            self._log_points.append(p)
+            self._log_refs.append(q)
+
+    @property
+    def tracking_log(self) -> tuple[np.ndarray, np.ndarray]:
+        """(points, references), (k, 2) each, of the ticks since closed-loop control began."""
+        if not self._log_points:
+            return np.zeros((0, 2)), np.zeros((0, 2))
+        return np.array(self._log_points), np.array(self._log_refs)
+
+    @property
+    def solve_times(self) -> np.ndarray:
+        """Solve time (s) of every solve of the run."""
+        return np.array(self._log_solve_times)
+
+    def metrics(self) -> dict:
+        """Run metrics: c_prec, e_max, c_obj, t_solve_avg, t_solve_p99 and the counters."""
+        y, r = self.tracking_log
+        return metrics.summarize(
+            y,
+            r,
+            self._log_costs,
+            self._log_solve_times,
+            tracked_ticks=int(y.shape[0]),
+            statuses=dict(self.status_counts),
+            **self.counts,
+        )
