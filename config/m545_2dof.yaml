@@ -37,8 +37,10 @@ deepc_controller:
     # y_min: [4.5, -0.5]   # optional output bounds [m], one value or one per output
     # y_max: [6.5, 1.5]
     time_limit: 0.04   # solver budget per tick [s] (of the 50 ms period); 0.0 = no deadline
-    # Solver settings (other DeePCConfig fields) keep their package defaults unless set, e.g.
-    # solver: osqp, eps_abs: 1.0e-4, eps_rel: 1.0e-4, max_iter: 4000 (what the tests use).
+    # Solver (other DeePCConfig fields keep their package defaults unless set): dense = the
+    # exact interior-point + certified active-set solver (default, what the tests use);
+    # osqp = the sparse ADMM formulation, e.g. with eps_abs: 1.0e-4, eps_rel: 1.0e-4.
+    # solver: dense
 
     # --- safety ---
     stale_timeout: 0.1     # inputs older than this [s] (2 periods) -> zero command, ERROR
