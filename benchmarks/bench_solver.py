@@ -230,6 +230,8 @@ def clarabel_reference(data, cfg, ctrl, u_ini, y_ini, r):
 
 def stats(times):
     t = np.asarray(times) * 1e3
+    if t.size == 0:  # a baseline that was not run (--baseline-steps 0)
+        return math.nan, math.nan, math.nan
     return float(np.median(t)), float(np.percentile(t, 99)), float(t.max())
 
 

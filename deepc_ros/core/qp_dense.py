@@ -15,9 +15,11 @@ Two methods share one epigraph form (x = g, t_g >= |g|, s_k >= |A_i w - b_i|):
 * ``ipm``: a Mehrotra predictor-corrector interior point method. The epigraph variables
   are eliminated analytically (in a cancellation-free form, see ``_omega``), so each
   iteration factors one dense c x c matrix Dg + Z_f' Omega Z_f plus the re x re Schur
-  complement of the equality rows, with one step of iterative refinement on the full
-  Newton system. Cold start every call: warm-starting it from the previous step's
-  (shifted) solution took more iterations than a cold start in the closed-loop benchmark.
+  complement of the equality rows, with iterative refinement on the full Newton system
+  (one step, up to three while the residual is above REFINE_TOL); LAPACK potrf/trtrs and
+  BLAS syrk/trmm are called directly. Cold start every call (its Newton matrix depends on
+  the data only and is factored once): warm-starting from the previous step's (shifted)
+  solution took more iterations in the closed loop.
 * ``polish``: a primal-dual active-set method. From the IPM's active-set guess (Tapia's
   indicator) it solves the equality-constrained QP of that face by the null-space method
   (rank-revealing QR; the optimal g of DeePC is often not unique, and flat directions keep
@@ -45,6 +47,9 @@ CERT_TOL = 1e-7
 #: Relative residuals and duality gap at which the IPM hands over to the polish, and below
 #: which an IPM point counts as 'solved' when no face could be certified.
 IPM_TOL = 1e-5
+#: Relative residual of a Newton direction above which it gets extra refinement steps (up to
+#: ``refine_max``): near the optimum one step leaves the dual residual stalling at ~1e-5.
+REFINE_TOL = 1e-8
 
 
 class _Timeout(Exception):
@@ -128,8 +133,6 @@ class CondensedQP:
             self.bs.append(slice(off, off + s))
             off += s
         self.m = off
-        self.Sg = np.zeros((self.na, self.ng))
-        self.Sg[np.arange(self.na), self.grp] = 1.0
         # Omega (the w-space Hessian of one Newton system) is block diagonal over `blocks`
         # (contiguous row ranges of w that no term couples), which keeps its inverse cheap.
         self.blocks = blocks or [slice(0, self.rf)]
@@ -156,10 +159,26 @@ class CondensedQP:
             rows = self._gpad[k, self._gmask[k]]
             if np.any(supp[rows].sum(axis=0) > 1):
                 raise ValueError("rows of one inf-norm group must act on different entries of w")
-        self._Asupp = supp
+        # per-block constants of _omega: P block, rows of A restricted to the block, their
+        # support, the same-group indicator of those rows and the bounded entries
+        self._blk = []
+        for b, rows in zip(self.blocks, self._block_rows, strict=True):
+            gr = self.grp[rows]
+            self._blk.append(
+                dict(
+                    P=np.array(self.P[b, b]),
+                    A=np.ascontiguousarray(self.A[rows][:, b]),
+                    supp=supp[rows][:, b],
+                    same=(gr[:, None] == gr[None, :]).astype(float),
+                    bnd=[_in_block(idx, b) for idx in (self.iu, self.il)],
+                )
+            )
         scale = max(1.0, float(np.abs(self.P).max()) if self.rf else 1.0)
         self.delta = 1e-13 * scale * max(1.0, float(np.abs(self.Z).max()) ** 2)
         self.refine = 1  # refinement steps per Newton solve
+        self.refine_max = 3  # at most this many while the residual is above REFINE_TOL
+        self._krel = 0.0  # relative diagonal shift the last factorization of K needed
+        self._kkt0 = None  # cached Newton solve at the cold start (scaling D = 1)
 
     # ------------------------------------------------------------------ objective
     def objective(self, g, v: QPVectors) -> float:
@@ -239,24 +258,23 @@ class CondensedQP:
             others = np.zeros(self.na)
             others[self._gpad[self._gmask]] = (pre + suf)[self._gmask]
             tot = others + a
-            w = a / tot
-            Mk = self.Sg.T @ ((w * cc)[:, None] * self.A)  # (ng, rf): sum_j w_j c_j A_j
-            Y = np.where(self._Asupp, (cc * others / tot)[:, None] * self.A, -Mk[self.grp])
+            coef = cc * others / tot
+            wc = a / tot * cc
         else:
             T, bq = np.zeros(0), np.zeros(0)
-        for b, rows in zip(self.blocks, self._block_rows, strict=True):
-            Ob = self.P[b, b].copy()
+        for rows, k in zip(self._block_rows, self._blk, strict=True):
+            Ob = k["P"].copy()
             if rows.size:
-                Ab = self.A[rows, b]
-                Yb = Y[rows, b]
+                Ab = k["A"]
+                # Y: rows of sqrt(a_i) (c_i e_i - m) restricted to the block (m: group mean)
+                Yb = np.where(
+                    k["supp"], coef[rows, None] * Ab, -(k["same"] @ (wc[rows, None] * Ab))
+                )
                 Ob += (Ab.T * dsing[rows]) @ Ab + (Yb.T * a[rows]) @ Yb
-            blocks.append(Ob)
-        for idx, d in ((self.iu, D5), (self.il, D6)):
-            for b, Ob in zip(self.blocks, blocks, strict=True):
-                sel = (idx >= b.start) & (idx < b.stop)
-                if sel.any():
-                    j = idx[sel] - b.start
+            for (sel, j), d in zip(k["bnd"], (D5, D6), strict=True):
+                if sel.size:
                     Ob[j, j] += d[sel]
+            blocks.append(Ob)
         return blocks, T, bq
 
     def _factor(self, D):
@@ -272,25 +290,33 @@ class CondensedQP:
             Dg = np.zeros(c)
         Dg = Dg + self.delta
         Oms, T, bq = self._omega(D3, D4, D5, D6)
-        Zf, Ze, ZeT, A, grp, ng = self.Zf, self.Ze, self.ZeT, self.A, self.grp, self.ng
+        Zf, ZeT, A, grp, ng = self.Zf, self.ZeT, self.A, self.grp, self.ng
         ZfT = self.ZfT
-        K = np.zeros((c, c))
+        # K = Dg + Zf' Omega Zf, accumulated in place (lower triangle) by BLAS syrk
+        K = None
         for b, Ob in zip(self.blocks, Oms, strict=True):
-            L = np.tril(_chol(Ob)[0])
-            Cb = L.T @ Zf[b]
-            K += sl.blas.dsyrk(1.0, Cb, trans=1, lower=1)
-        K[np.diag_indices(c)] += Dg
-        Kf = _chol(K)
+            Cb = _trmm_lt(_chol(Ob)[0], Zf[b])  # L' Zf[b], so Zf' Ob Zf = Cb' Cb
+            if K is None:
+                K = _syrk(1.0, Cb, trans=1, lower=1)
+            else:
+                K = _syrk(1.0, Cb, beta=1.0, c=K, trans=1, lower=1, overwrite_c=1)
+        if K is None:
+            K = np.zeros((c, c))
+        K.flat[:: c + 1] += Dg
+        # near the optimum K is often PD only to rounding: start from the last shift needed
+        Lk, self._krel = _chol(K, self._krel)
         if re:  # Schur complement Ze K^-1 Ze' = X'X with X = L^-1 Ze'
-            X = sl.solve_triangular(Kf[0], ZeT, lower=True, check_finite=False)
-            Sf = _chol(sl.blas.dsyrk(1.0, X, trans=1, lower=1))
+            X = _trtrs(Lk, ZeT, lower=1)[0]
+            Ls = _chol(_syrk(1.0, X, trans=1, lower=1))[0]
+            XT = np.ascontiguousarray(X.T)
 
         def solve_g(rt, rnu):
-            y = sl.cho_solve(Kf, rt, check_finite=False)
+            # K^-1 rt, then the correction K^-1 Ze' dnu = L^-T (X dnu): one full solve
+            y = _trtrs(Lk, rt, lower=1)[0]
             if not re:
-                return y, np.zeros(0)
-            dnu = sl.cho_solve(Sf, Ze @ y - rnu, check_finite=False)
-            return sl.cho_solve(Kf, rt - ZeT @ dnu, check_finite=False), dnu
+                return _trtrs(Lk, y, lower=1, trans=1)[0], np.zeros(0)
+            dnu = _potrs(Ls, XT @ y - rnu, lower=1)[0]
+            return _trtrs(Lk, y - X @ dnu, lower=1, trans=1)[0], dnu
 
         def kkt(rx_g, rx_tg, rx_sk, rnu):
             rt = rx_g
@@ -320,8 +346,12 @@ class CondensedQP:
         Zf, Ze, ZfT, ZeT, P = self.Zf, self.Ze, self.ZfT, self.ZeT, self.P
         cg = c if self.use_g else 0
         qtg = np.full(cg, self.lam_g)
+        self._krel = 0.0  # diagonal shift K needed (see _factor); per call: deterministic
         if start is None:
-            kkt0 = self._factor(np.ones(m))
+            if self._kkt0 is None:  # the starting point's Newton matrix depends on data only
+                self._krel = 0.0
+                self._kkt0 = self._factor(np.ones(m))
+            kkt0 = self._kkt0
             hg, htg, hsk = self._GT(h)
             g, tg, sk, nu = kkt0(hg, htg, hsk, v.b0)
             s = h - self._G(g, tg, sk, Zf @ g)
@@ -391,8 +421,9 @@ class CondensedQP:
 
             def lin(e_g, e_tg, e_sk, e_p, e_G, rc, s=s, z=z):
                 # iterative refinement on the full Newton system (exact operators)
+                # (self.refine steps, then more while the residual is above REFINE_TOL)
                 d = lin0(e_g, e_tg, e_sk, e_p, e_G, rc)
-                for _ in range(self.refine):
+                for k in range(max(self.refine, self.refine_max)):
                     dg, dtg, dsk, dnu, ds, dz = d
                     r_g, r_tg, r_sk = self._GT(dz)
                     r_g = r_g + ZfT @ (P @ (Zf @ dg)) + ZeT @ dnu + e_g
@@ -401,6 +432,10 @@ class CondensedQP:
                     r_p = Ze @ dg + e_p
                     r_G = self._G(dg, dtg, dsk, Zf @ dg) + ds + e_G
                     r_c = z * ds + s * dz + rc
+                    if k >= self.refine:
+                        res = max(_amax(r_g), _amax(r_tg), _amax(r_sk)) / nrm_q
+                        if max(res, _amax(r_p) / nrm_h, _amax(r_G) / nrm_h) < REFINE_TOL:
+                            break
                     corr = lin0(r_g, r_tg, r_sk, r_p, r_G, r_c)
                     d = [a + b for a, b in zip(d, corr, strict=True)]
                 return d
@@ -738,29 +773,50 @@ def _max_step(v, dv) -> float:
     return min(1.0, float((-v[neg] / dv[neg]).min()))
 
 
+def _in_block(idx, b):
+    """(positions in idx of the entries inside slice b, those entries relative to b)."""
+    sel = np.flatnonzero((idx >= b.start) & (idx < b.stop))
+    return sel, idx[sel] - b.start
+
+
 def _group_max(e, grp, ng):
     out = np.zeros(ng)
     np.maximum.at(out, grp, e)
     return out
 
 
-def _chol(M):
-    """Lower Cholesky factor (cho_factor form) of a PSD matrix, shifted just enough to be PD.
+_potrf, _potrs, _trtrs = sl.lapack.get_lapack_funcs(("potrf", "potrs", "trtrs"), dtype=float)
+_syrk, _trmm = sl.blas.get_blas_funcs(("syrk", "trmm"), dtype=float)
 
-    The shift only perturbs a Newton direction (the residuals are always evaluated exactly),
-    so it never changes the point the methods converge to.
+
+def _trmm_lt(L, B):
+    """L' B for a lower triangular L (BLAS trmm)."""
+    return _trmm(1.0, L, B, lower=1, trans_a=1)
+
+
+def _chol(M, rel=0.0):
+    """Lower Cholesky factor (zero upper triangle) of a PSD matrix, shifted just enough to be PD.
+
+    Only the lower triangle of M is read. The diagonal shift starts at `rel` (relative to
+    the largest diagonal entry) and grows by 100x until the factorization succeeds; returns
+    (L, relative shift used). The shift only perturbs a Newton direction (the residuals are
+    always evaluated exactly), so it never changes the point the methods converge to.
     """
-    scale = max(float(np.abs(np.diag(M)).max()) if M.size else 1.0, 1e-300)
-    shift = 0.0
-    for k in range(8):
-        try:
-            Mk = M if shift == 0.0 else M + shift * np.eye(M.shape[0])
-            f = sl.cho_factor(Mk, lower=True, check_finite=False)
-            if np.all(np.isfinite(f[0])):
-                return f
-        except (np.linalg.LinAlgError, ValueError):
-            pass
-        shift = scale * (1e-14 if k == 0 else shift / scale * 100.0)
+    n = M.shape[0]
+    if n == 0:
+        return np.zeros((0, 0)), rel
+    scale = max(float(np.abs(np.diagonal(M)).max()), 1e-300)
+    for _ in range(8):
+        if rel == 0.0:
+            Mk = M
+        else:
+            Mk = M.copy()
+            Mk.flat[:: n + 1] += rel * scale
+        L, info = _potrf(Mk, lower=1, clean=1)
+        # a NaN/inf anywhere in the lower triangle reaches the diagonal of L
+        if info == 0 and np.all(np.isfinite(np.diagonal(L))):
+            return L, rel
+        rel = 1e-14 if rel == 0.0 else rel * 100.0
     raise np.linalg.LinAlgError("matrix is not positive semidefinite")
 
 
