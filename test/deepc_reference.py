@@ -3,6 +3,7 @@
 import math
 
 import cvxpy as cp
+import numpy as np
 
 
 def solve_reference(data, cfg, Q, R, u_ini, y_ini, r, u_min, u_max, y_min=None, y_max=None):
@@ -40,3 +41,18 @@ def solve_reference(data, cfg, Q, R, u_ini, y_ini, r, u_min, u_max, y_min=None, 
     prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
     assert prob.status == cp.OPTIMAL, prob.status
     return float(prob.value), u.value, y.value, g.value
+
+
+def random_lti_trajectory(seed, m=2, p=2, nx=4, T=90, noise=0.01):
+    """(u, y, rng): a random stable LTI system driven by white noise, with output noise."""
+    rng = np.random.default_rng(seed)
+    A = rng.normal(size=(nx, nx))
+    A *= 0.9 / max(abs(np.linalg.eigvals(A)))
+    B, C = rng.normal(size=(nx, m)), rng.normal(size=(p, nx))
+    u = rng.normal(size=(T, m))
+    x, y = np.zeros(nx), np.zeros((T, p))
+    for k in range(T):
+        y[k] = C @ x
+        x = A @ x + B @ u[k]
+    y += noise * rng.normal(size=y.shape)
+    return u, y, rng

@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from deepc_reference import solve_reference
+from deepc_reference import random_lti_trajectory, solve_reference
 
 from deepc_ros.core.deepc import DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
@@ -14,16 +14,7 @@ from deepc_ros.sim.two_link import LinearTwoLink
 
 
 def _random_lti_data(seed, m=2, p=2, nx=4, T=90, t_ini=4, n=6, noise=0.01):
-    rng = np.random.default_rng(seed)
-    A = rng.normal(size=(nx, nx))
-    A *= 0.9 / max(abs(np.linalg.eigvals(A)))
-    B, C = rng.normal(size=(nx, m)), rng.normal(size=(p, nx))
-    u = rng.normal(size=(T, m))
-    x, y = np.zeros(nx), np.zeros((T, p))
-    for k in range(T):
-        y[k] = C @ x
-        x = A @ x + B @ u[k]
-    y += noise * rng.normal(size=y.shape)
+    u, y, rng = random_lti_trajectory(seed, m, p, nx, T, noise)
     return HankelData.from_trajectories(u, y, t_ini, n, dt=0.05), u, y, rng
 
 
