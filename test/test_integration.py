@@ -1,0 +1,178 @@
+"""Launch-free integration tests: the whole chain with the real nodes on simulated time.
+
+Each closed-loop run is 15-20 s of simulated tracking (lockstep, about real time on two
+loaded cores). Bounds (measured values in the README / the lead's report):
+
+* 2-DOF, circle R = 0.5 m, T = 20 s about (5.5, 0.5) m: c_prec <= 0.05 m, e_max <= 0.15 m,
+  with measurement noise eta = 0.02 (c_prec on the true shovel point) only <= NOISE_BOUND;
+* 4-DOF, same circle: c_prec <= C_PREC_4DOF (target 0.10 m not met yet);
+* fresh collection: c_prec <= C_PREC_FRESH (at the 0.05 m target, not reliably below);
+* the baselines run through the same node (their ranking is reported, not asserted);
+* lambda_u = lambda_a = 100 put less energy into the 1-2 Hz chassis band than 0 (Fig. 6.2);
+* shovel-angle mismatch (data at 0 deg, tracking at 45 deg, Fig. 6.5): still tracks, within
+  MISMATCH_BOUND.
+"""
+
+import json
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from deepc_ros.bagio import bag_infos
+from deepc_ros.tools import demo
+from deepc_ros.tools.pipeline import PipelineError, Scenario, build, closed_loop, run_scenario
+
+ROOT = Path(__file__).resolve().parents[1]
+BAG_2DOF = ROOT / "bags" / "m545_2dof"
+BAG_4DOF = ROOT / "bags" / "m545_4dof"
+C_PREC_2DOF, E_MAX_2DOF = 0.05, 0.15  # the targets, met on the sample bag's data
+#: Regression guards where the target is not met yet (measured: fresh 60 s collection
+#: c_prec 0.050 m / e_max 0.150 m; 4-DOF c_prec 0.23-0.26 m against the 0.10 m target).
+C_PREC_FRESH, E_MAX_FRESH = 0.08, 0.25
+C_PREC_4DOF = 0.30
+MISMATCH_BOUND = 0.15
+NOISE_BOUND = 0.2  # eta = 0.02 misses the 0.05 m target so far (measured 0.14 m)
+#: A generous solver deadline: in lockstep the loop waits for the solve, so the closed loop
+#: depends little on the machine's load (the 50 ms budget is measured by the demo).
+DETERMINISTIC = {"time_limit": 0.2}
+#: Settings for noisy data (more regularisation, softer sigma; thesis §5.2.3).
+NOISY = {"lambda_g": 30.0, "lambda_y": 100.0}
+
+pytestmark = pytest.mark.ros
+
+
+def _need(bag: Path):
+    assert bag.exists(), f"sample bag {bag} is part of the repository"
+    return bag
+
+
+# --- fast: user mistakes ----------------------------------------------------------------------
+def test_demo_rejects_a_circle_outside_the_workspace(tmp_path, capsys):
+    code = demo.main(["--center", "9.5", "0.5", "--radius", "0.5", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1
+    assert len(err) == 1 and "leaves the workspace" in err[0]
+    assert not (tmp_path / "o").exists()
+
+
+@pytest.mark.parametrize(
+    "args, word",
+    [(["--radius", "-1"], "--radius"), (["--period", "2"], "--period"),
+     (["--noise", "nan"], "--noise")],
+)  # fmt: skip
+def test_demo_rejects_bad_settings_with_one_line(tmp_path, capsys, args, word):
+    code = demo.main([*args, "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and word in err[0]
+
+
+def test_demo_refuses_to_overwrite_a_foreign_directory(tmp_path, capsys):
+    (tmp_path / "keep.txt").write_text("mine")
+    assert demo.main(["--out", str(tmp_path)]) == 1
+    assert "not a deepc_demo output" in capsys.readouterr().err
+    assert (tmp_path / "keep.txt").exists()
+
+
+def test_reachable_circles_of_the_target_range_validate():
+    from deepc_ros.tools.pipeline import validate
+
+    for r in (0.4, 0.6, 0.8):
+        for period in (15.0, 30.0):
+            validate(Scenario(radius=r, period=period))
+    with pytest.raises(PipelineError, match="workspace"):
+        validate(Scenario(center=(3.0, 3.0), radius=0.8))
+
+
+# --- slow: closed loop --------------------------------------------------------------------------
+@pytest.mark.slow
+def test_demo_full_chain_from_fresh_collection(tmp_path, capsys):
+    """deepc_demo end to end: collect -> bag -> hankel.npz -> closed loop -> metrics + plots."""
+    out = tmp_path / "demo"
+    code = demo.main(
+        ["--duration", "20", "--collect-duration", "60", "--time-limit", "0.2", "--out", str(out)]
+    )
+    printed = capsys.readouterr().out
+    assert code == 0
+    m = json.loads((out / "metrics.json").read_text())
+    for key in ("c_prec", "e_max", "c_obj", "t_solve_avg", "t_solve_p99", "ticks", "fallbacks"):
+        assert key in m
+    assert m["c_prec"] <= C_PREC_FRESH and m["e_max"] <= E_MAX_FRESH, m
+    assert m["ticks"] >= 20 / 0.05 - 2
+    assert "| DeePC |" in printed
+    for png in ("trajectory_xz", "tracking_error", "joint_velocity_commands",
+                "solve_time_histogram", "chassis_acceleration_spectrum"):  # fmt: skip
+        assert (out / f"{png}.png").stat().st_size > 10_000
+    (info,) = bag_infos([out / "closed_loop"])
+    for topic in ("/joint_states", "/shovel_position", "/joint_velocity_commands",
+                  "/reference_point"):  # fmt: skip
+        assert info.topics[topic][1] >= 390, (topic, info.topics[topic])
+    (collected,) = bag_infos([out / "collect"])
+    assert collected.duration >= 59.0
+
+
+@pytest.mark.slow
+def test_sample_bag_2dof_deepc_and_baselines(tmp_path):
+    """DeePC, ARX-MPC and PID through the same node on the sample bag's data.
+
+    The ranking is reported, not asserted: on this simulator the baselines currently track
+    at least as well as DeePC (see the lead's report / README).
+    """
+    sc = Scenario(duration=20.0, controller=DETERMINISTIC)
+    _, runs = run_scenario(sc, tmp_path, bags=[_need(BAG_2DOF)], compare=True)
+    deepc, arx, pid = (r.metrics for r in runs)
+    assert deepc["c_prec"] <= C_PREC_2DOF and deepc["e_max"] <= E_MAX_2DOF, deepc
+    assert arx["c_prec"] < 0.1 and pid["c_prec"] < 0.1, (arx["c_prec"], pid["c_prec"])
+    assert [r.name for r in runs] == ["DeePC", "ARX-MPC", "PID"]
+    for r in runs:
+        assert np.all(np.isfinite(r.u)) and np.all(np.abs(r.u) <= 0.4 + 1e-9)
+
+
+@pytest.mark.slow
+def test_sample_bag_4dof_circle(tmp_path):
+    sc = Scenario(dof=4, duration=20.0, controller=DETERMINISTIC)
+    data = build(sc, [_need(BAG_4DOF)], tmp_path / "h.npz")
+    assert data.m == 4
+    res = closed_loop(sc, tmp_path / "h.npz")
+    assert res.metrics["c_prec"] <= C_PREC_4DOF, res.metrics
+    assert res.u.shape[1] == 4
+
+
+@pytest.mark.slow
+def test_noise_eta_0_02_fresh_collection(tmp_path):
+    sc = Scenario(
+        duration=15.0, noise=0.02, collect_duration=60.0, controller={**DETERMINISTIC, **NOISY}
+    )
+    _, (run,) = run_scenario(sc, tmp_path)
+    m = run.metrics
+    assert m["c_prec"] <= NOISE_BOUND, m
+    # the controller saw the noisy sensor: its own figure is on the measured point
+    assert m["c_prec_measured"] > m["c_prec"]
+
+
+@pytest.fixture(scope="module")
+def artifact_2dof(tmp_path_factory):
+    path = tmp_path_factory.mktemp("art") / "h.npz"
+    build(Scenario(), [_need(BAG_2DOF)], path)
+    return path
+
+
+@pytest.mark.slow
+def test_slew_and_acceleration_penalties_reduce_chassis_oscillation(artifact_2dof):
+    """lambda_u = lambda_a = 100 against 0: less 1-2 Hz chassis acceleration (thesis Fig. 6.2)."""
+    base = Scenario(duration=15.0)
+    energy = {}
+    for lam in (0.0, 100.0):
+        sc = replace(base, controller={**DETERMINISTIC, "lambda_u": lam, "lambda_a": lam})
+        energy[lam] = closed_loop(sc, artifact_2dof).metrics["band_energy_1_2hz"]
+    assert energy[100.0] < 0.8 * energy[0.0], energy
+
+
+@pytest.mark.slow
+def test_shovel_angle_mismatch_data_0_tracking_45_degrees(artifact_2dof):
+    """Data recorded at shovel 0 deg, tracking with the shovel frozen at 45 deg (Fig. 6.5)."""
+    sc = Scenario(duration=15.0, shovel_angle=-np.pi / 4, controller=DETERMINISTIC)
+    res = closed_loop(sc, artifact_2dof)
+    assert res.metrics["c_prec"] <= MISMATCH_BOUND, res.metrics
+    assert res.metrics["zero_after_fallback"] == 0

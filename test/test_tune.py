@@ -1,0 +1,92 @@
+"""deepc_tune: the thesis procedure and the Optuna search (two workers on one SQLite file)."""
+
+import json
+import math
+from pathlib import Path
+
+import pytest
+import rclpy
+from rclpy.context import Context
+from rclpy.lifecycle import TransitionCallbackReturn
+
+from deepc_ros.nodes.deepc_controller import DeePCController
+from deepc_ros.tools import tune
+from deepc_ros.tools.pipeline import Scenario, build
+
+ROOT = Path(__file__).resolve().parents[1]
+BAG_2DOF = ROOT / "bags" / "m545_2dof"
+
+pytestmark = pytest.mark.ros
+
+
+def test_delay_horizon_covers_the_valve_delay():
+    k = tune.delay_horizon()
+    assert 10 <= k <= 30 and k % 5 == 0
+    assert k * 0.05 >= 0.7  # longer than dead time + lag time constant
+
+
+def test_best_yaml_is_loaded_by_the_controller_params_file(tmp_path):
+    art = tmp_path / "h.npz"
+    build(Scenario(controller={"t_ini": 15, "n": 15}), [BAG_2DOF], art)
+    params = {**Scenario().controller_params(), "t_ini": 15, "n": 15, "lambda_y": math.inf}
+    path = tune.write_best(tmp_path, params, str(art), {"c_prec": 0.02, "t_solve_avg": 0.01})
+    assert tune.load_params_file(path)["t_ini"] == 15
+    ctx = Context()
+    rclpy.init(context=ctx, args=["--ros-args", "--params-file", str(path)])
+    try:
+        node = DeePCController(context=ctx)
+        try:
+            assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS, node.last_error
+            assert node.get_parameter("t_ini").value == 15
+            assert node.get_parameter("lambda_y").value == math.inf
+            assert node.get_parameter("hankel_file").value == str(art.resolve())
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
+def test_bad_bag_gives_one_line(tmp_path, capsys):
+    code = tune.main(["procedure", "--bag", str(tmp_path / "nope"), "--out", str(tmp_path)])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1 and len(err) == 1 and "does not exist" in err[0]
+
+
+@pytest.mark.slow
+def test_procedure_on_the_sample_bag_writes_best_and_sweeps(tmp_path):
+    out = tmp_path / "t"
+    code = tune.main([
+        "procedure", "--bag", str(BAG_2DOF), "--duration", "6", "--out", str(out), "--quiet",
+        "--lambda-y", "1e2,1e5", "--lambda-g", "1,100", "--hr-y", "2.5", "--r-values", "1",
+    ])  # fmt: skip
+    assert code == 0
+    doc = json.loads((out / "tune.json").read_text())
+    stages = [e["stage"] for e in doc["evaluations"]]
+    assert stages.count("lambda_y") == 2 and stages.count("lambda_g") == 2
+    lg = {e["params"]["lambda_g"]: e["metrics"]["c_prec"] for e in doc["evaluations"]
+          if e["stage"] == "lambda_g"}  # fmt: skip
+    # over-regularisation (lambda_g = 100) tracks worse than lambda_g = 1 (thesis Fig. 5.6)
+    assert lg[1.0] < lg[100.0]
+    best = tune.load_params_file(out / "best.yaml")
+    assert best["lambda_g"] == 1.0
+    for png in ("sweep_lambda_g", "sweep_lambda_y", "sweep_hr_y"):
+        assert (out / f"{png}.png").stat().st_size > 5_000
+
+
+@pytest.mark.slow
+def test_optuna_two_workers_share_one_sqlite_study(tmp_path):
+    import optuna  # pinned dependency: optuna==5.1.0
+
+    out = tmp_path / "o"
+    code = tune.main([
+        "optuna", "--bag", str(BAG_2DOF), "--duration", "5", "--out", str(out), "--quiet",
+        "--workers", "2", "--trials", "1", "--t-ini", "15,20",
+    ])  # fmt: skip
+    assert code == 0
+    study = optuna.load_study(study_name="deepc_tune", storage=f"sqlite:///{out / 'optuna.db'}")
+    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    assert len(done) == 2
+    assert len({t.user_attrs["pid"] for t in done}) == 2  # two worker processes
+    best = tune.load_params_file(out / "best.yaml")
+    assert best["t_ini"] in (15, 20) and best["n"] == best["t_ini"]
+    assert Path(best["hankel_file"]).exists()
