@@ -67,7 +67,7 @@ CONTROLLER_DEFAULTS = {
 #: has no parameter for the method, so the pipeline hands it a DeePC built with this one
 #: (`deepc_factory`); on these shared 2-core machines the warm-started OSQP form at 1e-4 is
 #: the one that stays inside the 50 ms budget.
-SOLVER = os.environ.get("DEEPC_SOLVER", "osqp")
+SOLVER = "osqp"
 SOLVER_EPS = 1.0e-4
 #: Margin [rad] the circle keeps inside the boom and dipper ranges (the controller needs room).
 REACH_MARGIN = 0.05
