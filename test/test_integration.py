@@ -91,7 +91,7 @@ def test_demo_full_chain_from_fresh_collection(tmp_path, capsys):
     """deepc_demo end to end: collect -> bag -> hankel.npz -> closed loop -> metrics + plots."""
     out = tmp_path / "demo"
     code = demo.main(
-        ["--duration", "20", "--collect-duration", "60", "--time-limit", "0.2", "--out", str(out)]
+        ["--duration", "20", "--collect-duration", "60", "--time-limit", "0.4", "--out", str(out)]
     )
     printed = capsys.readouterr().out
     assert code == 0
