@@ -22,6 +22,10 @@ $(STAMP): requirements.txt requirements-dev.txt setup.py package.xml
 	@test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install --quiet --disable-pip-version-check -r requirements-dev.txt
 	$(PY) -m pip install --quiet --disable-pip-version-check --no-deps --no-build-isolation -e .
+	@# setup.cfg puts the executables in lib/deepc_ros (where `ros2 run` looks); link them into
+	@# the venv's bin/ too, so `.venv/bin/<name>` works as on any Python install.
+	@for exe in $(VENV)/lib/deepc_ros/*; do \
+		test -f "$$exe" && ln -sf "$$(realpath $$exe)" $(VENV)/bin/; done; true
 	@touch $@
 
 test: venv

@@ -48,6 +48,18 @@ def test_core_and_sim_never_import_rclpy():
             assert "import rclpy" not in text and "from rclpy" not in text, f
 
 
+def test_executables_are_on_the_venv_path_and_answer_help():
+    """`make` links the seven executables into the venv's bin/ (README, DESIGN.md section 5)."""
+    bindir = Path(sys.executable).parent
+    missing = sorted(e for e in EXECUTABLES if not (bindir / e).exists())
+    assert not missing, f"not in {bindir}: {missing}"
+    for exe in ("build_hankel", "deepc_demo", "deepc_tune"):
+        res = subprocess.run(
+            [str(bindir / exe), "--help"], capture_output=True, text=True, timeout=60
+        )
+        assert res.returncode == 0 and "usage" in res.stdout, (exe, res.stderr)
+
+
 @pytest.mark.slow
 def test_colcon_build_installs_executables_config_and_ament_index(tmp_path):
     colcon = Path(sys.executable).with_name("colcon")
