@@ -116,3 +116,17 @@ def stamp_from_seconds(t: float):
     msg = Time()
     msg.sec, msg.nanosec = divmod(ns, 1_000_000_000)
     return msg
+
+
+def flush(publisher, timeout_s: float = 0.5) -> bool:
+    """Wait until a reliable publisher's messages are acknowledged (at most `timeout_s`).
+
+    Used after the final zero command before a node exits: without it DDS may drop the last
+    message when the process ends right after publishing it (seen in tests).
+    """
+    from rclpy.duration import Duration
+
+    try:
+        return bool(publisher.wait_for_all_acked(Duration(nanoseconds=int(timeout_s * 1e9))))
+    except Exception:  # context already shut down: nothing more can be delivered
+        return False

@@ -46,6 +46,7 @@ from deepc_ros.core.reference import CircleReference, TimedPath, output_horizon
 from deepc_ros.nodes.common import (
     COMMAND_FORMATS,
     command_type,
+    flush,
     joint_state_positions,
     make_command,
     make_point,
@@ -507,6 +508,7 @@ class DeePCController(Node):
             self._timer = None
         try:
             self._publish_command(self.loop.zero, self.get_clock().now())
+            flush(self._cmd_pub)  # delivered before the node may exit
         except Exception as exc:  # context already gone: nothing more can be sent
             self.get_logger().error(f"could not publish the zero command: {exc}")
         self.run_metrics = self.loop.metrics()

@@ -30,6 +30,7 @@ from deepc_ros.core.excitation import Excitation, ExcitationConfig
 from deepc_ros.nodes.common import (
     COMMAND_FORMATS,
     command_type,
+    flush,
     joint_state_positions,
     make_command,
     point_xz,
@@ -240,9 +241,12 @@ class ExcitationNode(Node):
         )
         self.commands_sent += 1
 
-    def publish_zero(self) -> None:
-        """Zero velocity for every excited joint (end, stale input, shutdown)."""
+    def publish_zero(self, wait: bool = False) -> None:
+        """Zero velocity for every excited joint (end, stale input, shutdown); `wait` blocks
+        until subscribers acknowledged it (before exiting)."""
         self._publish(np.zeros(len(self.joints)))
+        if wait:
+            flush(self._cmd_pub)
 
 
 def _raise_interrupt(signum, frame):
@@ -272,7 +276,7 @@ def main(argv=None) -> int:
     finally:
         if node is not None:
             if rclpy.ok():
-                node.publish_zero()
+                node.publish_zero(wait=True)
             node.destroy_node()
         rclpy.try_shutdown()
     return rc
