@@ -56,3 +56,11 @@ def random_lti_trajectory(seed, m=2, p=2, nx=4, T=90, noise=0.01):
         x = A @ x + B @ u[k]
     y += noise * rng.normal(size=y.shape)
     return u, y, rng
+
+
+def solve_reference_of(ctrl, u_ini, y_ini, r, output_bounds=False):
+    """solve_reference with the weights and bounds a DeePC instance resolved from its config."""
+    return solve_reference(
+        ctrl.data, ctrl.config, ctrl.Q, ctrl.R, u_ini, y_ini, r, ctrl.u_min, ctrl.u_max,
+        ctrl.y_min if output_bounds else None, ctrl.y_max if output_bounds else None,
+    )  # fmt: skip

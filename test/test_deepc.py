@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from deepc_reference import random_lti_trajectory, solve_reference
+from deepc_reference import random_lti_trajectory, solve_reference_of
 
 from deepc_ros.core.deepc import DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
@@ -58,18 +58,8 @@ def test_solution_matches_independent_clarabel_formulation(case, seed):
     assert sol.status == "solved"
     assert sol.u.shape == (6, 2) and sol.y.shape == (6, 2) and sol.sigma.shape == (4, 2)
     assert sol.g.shape == (d.columns,) and sol.solve_time > 0
-    ref_cost, ref_u, ref_y, ref_g = solve_reference(
-        d,
-        cfg,
-        ctrl.Q,
-        ctrl.R,
-        u_ini,
-        y_ini,
-        r,
-        ctrl.u_min,
-        ctrl.u_max,
-        None if yb is None else ctrl.y_min,
-        None if yb is None else ctrl.y_max,
+    ref_cost, ref_u, ref_y, ref_g = solve_reference_of(
+        ctrl, u_ini, y_ini, r, output_bounds=yb is not None
     )
     assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
     # the cost function itself is the section-4 objective: it reproduces CVXPY's value

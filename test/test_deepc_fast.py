@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from deepc_reference import random_lti_trajectory, solve_reference
+from deepc_reference import random_lti_trajectory, solve_reference_of
 
 from deepc_ros.core.deepc import DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
@@ -44,9 +44,7 @@ def test_dense_solver_is_exact_on_random_instances(seed):
     ctrl = DeePC(data, _config())
     sol = ctrl.solve(u_ini, y_ini, r)
     assert sol.status == "solved"
-    ref_cost, ref_u, _, _ = solve_reference(
-        data, ctrl.config, ctrl.Q, ctrl.R, u_ini, y_ini, r, ctrl.u_min, ctrl.u_max
-    )
+    ref_cost, ref_u, _, _ = solve_reference_of(ctrl, u_ini, y_ini, r)
     assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
     np.testing.assert_allclose(sol.u, ref_u, atol=1e-3)
     # every term of (6.3) is in play: input bounds active, sigma nonzero, both inf-norms > 0
@@ -74,19 +72,7 @@ def test_dense_solver_is_exact_for_each_variant_of_the_problem(kw):
     ctrl = DeePC(data, _config(**kw))
     sol = ctrl.solve(u_ini, y_ini, r)
     assert sol.ok
-    ref_cost, *_ = solve_reference(
-        data,
-        ctrl.config,
-        ctrl.Q,
-        ctrl.R,
-        u_ini,
-        y_ini,
-        r,
-        ctrl.u_min,
-        ctrl.u_max,
-        ctrl.y_min if "y_min" in kw else None,
-        ctrl.y_max if "y_max" in kw else None,
-    )
+    ref_cost, *_ = solve_reference_of(ctrl, u_ini, y_ini, r, output_bounds="y_min" in kw)
     assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
     if "y_min" in kw:
         assert np.all(sol.y >= -1e-6) and np.all(sol.y <= 1.3 + 1e-6)

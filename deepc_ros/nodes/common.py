@@ -130,3 +130,16 @@ def flush(publisher, timeout_s: float = 0.5) -> bool:
         return bool(publisher.wait_for_all_acked(Duration(nanoseconds=int(timeout_s * 1e9))))
     except Exception:  # context already shut down: nothing more can be delivered
         return False
+
+
+def destroy_all(nodes, context) -> None:
+    """Destroy in-process nodes (newest first) and shut their context down, ignoring nodes
+    that are already gone: the teardown of the launch-free runs (demo, recordings)."""
+    import rclpy
+
+    for node in reversed(nodes):
+        try:
+            node.destroy_node()
+        except Exception:
+            pass
+    rclpy.try_shutdown(context=context)

@@ -37,36 +37,23 @@ from deepc_ros.sim.m545 import (
 
 #: DeePC settings of the demo (thesis §5.2.4 procedure on this simulator, see deepc_tune).
 #: pairing 'same': build_hankel puts u_k = the command sent in answer to measurement k.
-CONTROLLER_DEFAULTS = {
-    2: {
-        "t_ini": 20,
-        "n": 20,
-        "Q": [1000.0],
-        "R": [1.0],
-        "lambda_g": 1.0,
-        "lambda_y": 1.0e5,
-        "lambda_u": 10.0,
-        "lambda_a": 1.0,
-        "u_min": [-0.4],
-        "u_max": [0.4],
-    },
-    4: {
-        "t_ini": 20,
-        "n": 20,
-        "Q": [1000.0],
-        "R": [1.0],
-        "lambda_g": 1.0,
-        "lambda_y": 1.0e5,
-        "lambda_u": 10.0,
-        "lambda_a": 1.0,
-        "u_min": [-0.4],
-        "u_max": [0.4],
-    },
+_DEEPC_DEFAULTS = {
+    "t_ini": 20,
+    "n": 20,
+    "Q": [1000.0],
+    "R": [1.0],
+    "lambda_g": 1.0,
+    "lambda_y": 1.0e5,
+    "lambda_u": 10.0,
+    "lambda_a": 1.0,
+    "u_min": [-0.4],
+    "u_max": [0.4],
 }
-#: DeePC QP method (DeePCConfig.solver) and tolerance used by the pipeline. The controller node
-#: has no parameter for the method, so the pipeline hands it a DeePC built with this one
-#: (`deepc_factory`); on these shared 2-core machines the warm-started OSQP form at 1e-4 is
-#: the one that stays inside the 50 ms budget.
+#: Per DOF (the same values so far; 4-DOF tuning is open, see README).
+CONTROLLER_DEFAULTS = {2: dict(_DEEPC_DEFAULTS), 4: dict(_DEEPC_DEFAULTS)}
+#: DeePC QP method (DeePCConfig.solver) and tolerance used by the pipeline, handed to the
+#: controller as a DeePC built with this one (`deepc_factory`); on these shared 2-core
+#: machines the warm-started OSQP form at 1e-4 is the one that stays inside the 50 ms budget.
 SOLVER = "osqp"
 SOLVER_EPS = 1.0e-4
 #: Margin [rad] the circle keeps inside the boom and dipper ranges (the controller needs room).
@@ -297,6 +284,7 @@ def closed_loop(
     from rclpy.lifecycle import TransitionCallbackReturn
     from sensor_msgs.msg import JointState
 
+    from deepc_ros.nodes.common import destroy_all
     from deepc_ros.nodes.data_collector import DataCollector
     from deepc_ros.nodes.deepc_controller import DeePCController
     from deepc_ros.nodes.m545_sim import M545SimNode
@@ -446,12 +434,7 @@ def closed_loop(
         if collector is not None:
             collector.close()
     finally:
-        for node in reversed(nodes):
-            try:
-                node.destroy_node()
-            except Exception:
-                pass
-        rclpy.try_shutdown(context=ctx)
+        destroy_all(nodes, ctx)
 
     ticks = sorted(k for k in cmds if k in states)
     t = np.array([k * dt for k in ticks])

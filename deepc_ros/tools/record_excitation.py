@@ -27,7 +27,7 @@ from sensor_msgs.msg import Imu, JointState
 
 from deepc_ros.bagio import BagError
 from deepc_ros.core.channels import ACTIVE_JOINTS
-from deepc_ros.nodes.common import command_type
+from deepc_ros.nodes.common import command_type, destroy_all
 from deepc_ros.nodes.data_collector import DataCollector
 from deepc_ros.nodes.excitation import ExcitationNode
 from deepc_ros.nodes.m545_sim import M545SimNode
@@ -193,12 +193,7 @@ def record_excitation(
         collector.close()
         return collector.path
     finally:
-        for node in reversed(nodes):
-            try:
-                node.destroy_node()
-            except Exception:
-                pass
-        rclpy.try_shutdown(context=ctx)
+        destroy_all(nodes, ctx)
 
 
 def main(argv=None) -> int:
