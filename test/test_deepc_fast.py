@@ -118,3 +118,40 @@ def test_osqp_formulation_stays_selectable_and_agrees():
 def test_unknown_solver_is_rejected_by_name():
     with pytest.raises(ValueError, match="solver must be one of dense, osqp"):
         DeePCConfig(solver="cvxpy")
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_sigma_zero_shortcut_is_the_exact_optimum_when_its_multipliers_allow_it(seed):
+    """Wide noisy data ([Up; Yp] full row rank) and a large lambda_y (the thesis's 1e5): the
+    solver takes the sigma = 0 variant, and its answer is the optimum of the soft problem."""
+    data, u_ini, y_ini, r = _lti_instance(seed, T=120)
+    ctrl = DeePC(data, _config(lambda_y=1e5, lambda_g=0.5))
+    assert ctrl._dense_hard is not None
+    sol = ctrl.solve(u_ini, y_ini, r)
+    assert sol.status == "solved" and sol.info["route"] == "sigma_zero"
+    assert np.abs(sol.sigma).max() == 0.0
+    np.testing.assert_allclose(data.Yp @ sol.g, y_ini.reshape(-1), atol=1e-8)
+    ref_cost, *_ = solve_reference_of(ctrl, u_ini, y_ini, r)
+    assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost  # (the optimal u need not be unique)
+
+
+def test_shortcut_is_rejected_when_a_multiplier_exceeds_lambda_y():
+    """Same data, small lambda_y: matching y_ini exactly costs more than lambda_y per unit,
+    so the optimum has sigma != 0; the solver must notice and solve the soft problem."""
+    data, u_ini, y_ini, r = _lti_instance(0, T=120)
+    ctrl = DeePC(data, _config(lambda_y=0.05, lambda_g=0.5))
+    sol = ctrl.solve(u_ini, y_ini, r)
+    assert sol.status == "solved" and sol.info["route"] == "soft"
+    assert np.abs(sol.sigma).sum() > 1e-4
+    ref_cost, *_ = solve_reference_of(ctrl, u_ini, y_ini, r)
+    assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
+
+
+def test_no_shortcut_when_sigma_zero_may_be_infeasible():
+    """Tall data: [Up; Yp] has more rows than columns, sigma = 0 may have no solution."""
+    data, u_ini, y_ini, r = _lti_instance(0, T=20)
+    assert data.columns < data.Up.shape[0] + data.Yp.shape[0]
+    ctrl = DeePC(data, _config(lambda_y=1e5))
+    assert ctrl._dense_hard is None
+    sol = ctrl.solve(u_ini, y_ini, r)
+    assert sol.info["route"] == "soft"

@@ -13,7 +13,12 @@ Two solvers, both exact (``DeePCConfig.solver``):
 
 * ``'dense'`` (default): u, y and sigma are eliminated, leaving a problem in g alone that
   ``qp_dense.CondensedQP`` solves with a structure-exploiting interior point method followed
-  by an active-set polish that certifies the optimum (see that module).
+  by an active-set polish that certifies the optimum (see that module). With a finite
+  lambda_y it first solves the sigma = 0 variant (lambda_y = inf) and keeps it when every
+  multiplier of Yp g = y_ini is at most lambda_y: by exact-penalty theory that point is then
+  the optimum of (6.3) itself. With the thesis's lambda_y = 1e5 this is most steps, and the
+  variant has no 1e5-weighted slack rows, so it is faster and certifies where the soft
+  problem often stalls at a relative gap of 1e-4; otherwise the soft problem is solved.
 * ``'osqp'``: the straightforward sparse formulation (variables g, u, y, sigma and epigraph
   variables t_g >= |g|, t_s >= |sigma|, s_k >= |du_k|_inf, e_k >= |a_k|_inf with the a-rows
   scaled by dt^2), built once; each call updates only q, l, u and warm-starts from the
@@ -32,12 +37,15 @@ import osqp
 import scipy.sparse as sp
 
 from deepc_ros.core.hankel import HankelData
-from deepc_ros.core.qp_dense import CondensedQP, QPVectors
+from deepc_ros.core.qp_dense import CondensedQP, QPResult, QPVectors
 
 STATUSES = ("solved", "solved_inaccurate", "time_limit", "infeasible", "failed")
 #: 'dense': the exact structure-exploiting solver of qp_dense (default); 'osqp': the
 #: straightforward sparse OSQP formulation (kept as the reference point of the benchmark).
 SOLVERS = ("dense", "osqp")
+#: [Up; Yp] counts as full row rank (sigma = 0 always feasible) above this relative
+#: singular value; below it the dense solver does not try the sigma = 0 variant first.
+PENALTY_RANK_TOL = 1e-10
 
 _OSQP_STATUS = {
     osqp.SolverStatus.OSQP_SOLVED: "solved",
@@ -200,11 +208,29 @@ class DeePC:
 
     # --- problem construction ------------------------------------------------------------
     def _build_dense(self):
-        """The condensed problem in g (qp_dense): rows of the Hankel matrix, groups, bounds."""
+        """The condensed problem(s) in g (qp_dense).
+
+        With a finite lambda_y > 0 a second, hard-constrained variant (sigma = 0) is built
+        when [Up; Yp] has full row rank: exact-penalty theory makes its optimum the optimum
+        of (6.3) whenever the multipliers of the rows Yp g = y_ini are at most lambda_y in
+        magnitude, and it is far better conditioned (no 1e5-weighted slack rows). `solve`
+        tries it first and falls back to the soft problem when that check fails.
+        """
         cfg, d = self.config, self.data
-        m, p, n, t = self.m, self.p, cfg.n, cfg.t_ini
         hard = cfg.lambda_y == math.inf
         soft = not hard and cfg.lambda_y > 0
+        self._dense = self._condensed(hard, soft)
+        self._dense_hard = None
+        if soft:
+            E = np.vstack([d.Up, d.Yp])
+            sv = np.linalg.svd(E, compute_uv=False)
+            if E.shape[0] <= E.shape[1] and sv[-1] > PENALTY_RANK_TOL * sv[0]:
+                self._dense_hard = self._condensed(True, False)
+
+    def _condensed(self, hard: bool, soft: bool) -> dict:
+        """One condensed variant: its CondensedQP and how to assemble the per-call vectors."""
+        cfg, d = self.config, self.data
+        m, p, n, t = self.m, self.p, cfg.n, cfg.t_ini
         eq = [d.Up] + ([d.Yp] if hard else [])
         ny = t * p if soft else 0  # sigma rows of w (only when they carry a cost)
         nu_, nyf = n * m, n * p
@@ -217,13 +243,13 @@ class DeePC:
         P[iy, iy] = np.kron(np.eye(n), 2.0 * self.Q)
         A_rows, grp, lam = [], [], []
         ng = 0
-        self._b_parts = []  # (kind, rows) to assemble the per-call offsets b
+        b_parts = []  # (kind, rows) to assemble the per-call offsets b
         if soft:  # lambda_y |sigma_j|: one group per row
             A_rows.append(np.eye(ny, rf))
             grp.append(ng + np.arange(ny))
             lam.append(np.full(ny, cfg.lambda_y))
             ng += ny
-            self._b_parts.append(("sigma", ny))
+            b_parts.append(("sigma", ny))
         if cfg.lambda_u > 0:  # lambda_u ||u_k - u_{k-1}||_inf
             Du = np.kron(np.eye(n) - np.eye(n, k=-1), np.eye(m))
             Au = np.zeros((nu_, rf))
@@ -232,7 +258,7 @@ class DeePC:
             grp.append(ng + np.repeat(np.arange(n), m))
             lam.append(np.full(n, cfg.lambda_u))
             ng += n
-            self._b_parts.append(("du", nu_))
+            b_parts.append(("du", nu_))
         if cfg.lambda_a > 0 and n >= 2:  # lambda_a ||a_k||_inf, a in units of y / dt^2
             D2 = (np.eye(n, k=-1) - 2.0 * np.eye(n) + np.eye(n, k=1))[: n - 1]
             Aa = np.zeros(((n - 1) * p, rf))
@@ -241,13 +267,13 @@ class DeePC:
             grp.append(ng + np.repeat(np.arange(n - 1), p))
             lam.append(np.full(n - 1, cfg.lambda_a / cfg.dt**2))
             ng += n - 1
-            self._b_parts.append(("acc", (n - 1) * p))
+            b_parts.append(("acc", (n - 1) * p))
         A = np.vstack(A_rows) if A_rows else np.zeros((0, rf))
         lo, hi = np.full(rf, -np.inf), np.full(rf, np.inf)
         lo[iu], hi[iu] = np.tile(self.u_min, n), np.tile(self.u_max, n)
         lo[iy], hi[iy] = np.tile(self.y_min, n), np.tile(self.y_max, n)
         blocks = [b for b in (slice(0, ny), iu, iy) if b.stop > b.start]
-        self._qp = CondensedQP(
+        qp = CondensedQP(
             Z,
             re,
             P,
@@ -259,15 +285,21 @@ class DeePC:
             cfg.lambda_g,
             blocks=blocks,
         )
-        self._dense = dict(hard=hard, soft=soft, ny=ny)
+        return dict(qp=qp, hard=hard, soft=soft, ny=ny, b_parts=b_parts)
 
-    def _dense_vectors(self, u_ini, y_ini, r) -> QPVectors:
+    @property
+    def _qp(self) -> CondensedQP:
+        """The condensed form of (6.3) itself (the soft variant when lambda_y is finite)."""
+        return self._dense["qp"]
+
+    def _dense_vectors(self, u_ini, y_ini, r, variant=None) -> QPVectors:
+        var = self._dense if variant is None else variant
         m, p, n = self.m, self.p, self.config.n
-        ny = self._dense["ny"]
-        q = np.zeros(self._qp.rf)
+        ny = var["ny"]
+        q = np.zeros(var["qp"].rf)
         q[ny + n * m :] = -2.0 * (r @ self.Q).reshape(-1)
         b = []
-        for kind, size in self._b_parts:
+        for kind, size in var["b_parts"]:
             part = np.zeros(size)
             if kind == "sigma":
                 part[:] = y_ini.reshape(-1)
@@ -276,7 +308,7 @@ class DeePC:
             else:
                 part[:p] = -y_ini[-1]
             b.append(part)
-        b0 = [u_ini.reshape(-1)] + ([y_ini.reshape(-1)] if self._dense["hard"] else [])
+        b0 = [u_ini.reshape(-1)] + ([y_ini.reshape(-1)] if var["hard"] else [])
         return QPVectors(
             q=q,
             b=np.concatenate(b) if b else np.zeros(0),
@@ -284,17 +316,49 @@ class DeePC:
             const=float(np.einsum("ki,ij,kj->", r, self.Q, r)),
         )
 
+    def _solve_penalty_shortcut(self, u_ini, y_ini, r, time_limit):
+        """(QPResult, vectors) of the sigma = 0 variant if it is the optimum of (6.3), else None.
+
+        Also returns None with the time spent when it does not apply, so the caller can
+        hand the rest of the budget to the soft problem.
+        """
+        var = self._dense_hard
+        v = self._dense_vectors(u_ini, y_ini, r, var)
+        res = var["qp"].solve(v, time_limit=time_limit)
+        if res.status == "time_limit":
+            return res, v, "time_limit"
+        nu_y = None if res.nu is None else res.nu[self.config.t_ini * self.m :]
+        if (
+            res.status == "solved"
+            and nu_y is not None
+            and np.all(np.isfinite(nu_y))
+            and float(np.abs(nu_y).max(initial=0.0)) <= self.config.lambda_y
+        ):
+            return res, v, "sigma_zero"
+        return None, None, "soft"
+
     def _solve_dense(self, u_ini, y_ini, r) -> DeePCSolution:
         cfg, n, m, p, t = self.config, self.config.n, self.m, self.p, self.config.t_ini
-        v = self._dense_vectors(u_ini, y_ini, r)
         t0 = time.perf_counter()
-        res = self._qp.solve(v, time_limit=cfg.time_limit)
+        res, route = None, "soft"
+        if self._dense_hard is not None:
+            res, v, route = self._solve_penalty_shortcut(u_ini, y_ini, r, cfg.time_limit)
+            qp = self._dense_hard["qp"]
+        if res is None:
+            left = None if cfg.time_limit is None else cfg.time_limit - (time.perf_counter() - t0)
+            v = self._dense_vectors(u_ini, y_ini, r)
+            qp = self._qp
+            if left is not None and left <= 0:
+                res = QPResult(np.zeros(qp.c), math.inf, "time_limit", 0, 0, math.inf)
+            else:
+                res = qp.solve(v, time_limit=left)
         solve_time = time.perf_counter() - t0
         g = res.g
         info = {
             "face_solves": res.face_solves,
             "gap": res.gap,
-            "infeasibility": self._qp.infeasibility(g, v),
+            "infeasibility": qp.infeasibility(g, v),
+            "route": route,
             **res.info,
         }
         if res.status == "failed" or not np.all(np.isfinite(g)):
@@ -302,7 +366,7 @@ class DeePC:
         uu = np.clip((self.data.Uf @ g).reshape(n, m), self.u_min, self.u_max)
         yy = (self.data.Yf @ g).reshape(n, p)
         sigma = (self.data.Yp @ g).reshape(t, p) - y_ini
-        if self._dense["hard"]:
+        if self._dense["hard"] or route == "sigma_zero":
             sigma = np.zeros((t, p)) if res.status == "solved" else sigma
         return DeePCSolution(
             u=uu,

@@ -78,6 +78,7 @@ class QPResult:
     gap: float  # certified duality gap (absolute), inf if not certified
     active: np.ndarray | None = None  # active-set mask of the epigraph rows
     dual_g: np.ndarray | None = None  # -(gradient of the smooth part) in g: |.| <= lam_g
+    nu: np.ndarray | None = None  # multipliers of the equality rows Z_e g = b0
     info: dict = field(default_factory=dict)
 
 
@@ -741,7 +742,7 @@ class CondensedQP:
     def _ipm_point(self, x, v, ipm_info):
         g = x[0]
         merit = max(ipm_info["pres"], ipm_info["dres"], ipm_info["gap"])
-        return dict(g=g, W=None, gap=math.inf, merit=merit)
+        return dict(g=g, W=None, gap=math.inf, merit=merit, nu=x[5])
 
     def _result(self, F, v, status, iters, faces, info):
         g = np.asarray(F["g"], dtype=float)
@@ -757,6 +758,7 @@ class CondensedQP:
             gap=float(F.get("gap", math.inf)) if status == "solved" else math.inf,
             active=F.get("W"),
             dual_g=F.get("vv"),
+            nu=F.get("nu"),
             info=info,
         )
 
