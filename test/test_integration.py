@@ -37,8 +37,6 @@ NOISE_BOUND = 0.2  # eta = 0.02 misses the 0.05 m target so far (measured 0.14 m
 #: A generous solver deadline: in lockstep the loop waits for the solve, so the closed loop
 #: depends little on the machine's load (the 50 ms budget is measured by the demo).
 DETERMINISTIC = {"time_limit": 0.4}  # below the sim's 0.5 s lockstep timeout
-#: Settings for noisy data (more regularisation, softer sigma; thesis §5.2.3).
-NOISY = {"lambda_g": 30.0, "lambda_y": 100.0}
 
 pytestmark = pytest.mark.ros
 
@@ -141,9 +139,7 @@ def test_sample_bag_4dof_circle(tmp_path):
 
 @pytest.mark.slow
 def test_noise_eta_0_02_fresh_collection(tmp_path):
-    sc = Scenario(
-        duration=15.0, noise=0.02, collect_duration=60.0, controller={**DETERMINISTIC, **NOISY}
-    )
+    sc = Scenario(duration=15.0, noise=0.02, collect_duration=60.0, controller=DETERMINISTIC)
     _, (run,) = run_scenario(sc, tmp_path)
     m = run.metrics
     assert m["c_prec"] <= NOISE_BOUND, m

@@ -37,8 +37,11 @@ from deepc_ros.sim.m545 import (
 
 #: DeePC settings of the demo (thesis §5.2.4 procedure on this simulator, see deepc_tune).
 #: pairing 'same': build_hankel puts u_k = the command sent in answer to measurement k.
+#: T_ini = 10 (not the 25 of the delay rule): with hr_y = 2.5 a shorter window leaves the
+#: data more columns per row; noise-free 2-DOF c_prec 0.034 m vs 0.046 m at T_ini = 20 and
+#: 0.04-0.07 m vs 0.40 m on R 0.8 m / 15 s (README, measured results).
 _DEEPC_DEFAULTS = {
-    "t_ini": 20,
+    "t_ini": 10,
     "n": 20,
     "Q": [1000.0],
     "R": [1.0],
@@ -51,6 +54,11 @@ _DEEPC_DEFAULTS = {
 }
 #: Per DOF (the same values so far; 4-DOF tuning is open, see README).
 CONTROLLER_DEFAULTS = {2: dict(_DEEPC_DEFAULTS), 4: dict(_DEEPC_DEFAULTS)}
+#: Changes when the scenario has measurement noise (eta > 0): a longer past horizon that
+#: averages the noise (the thesis needed T_ini >= 25 on the real machine), more
+#: regularisation and a softer sigma (thesis §5.2.3). Measured at eta = 0.02 (2-DOF, R 0.5 m):
+#: c_prec about 0.14 m with these, 0.37 m with the noise-free defaults (T_ini = 10).
+NOISY_DEFAULTS = {"t_ini": 20, "lambda_g": 30.0, "lambda_y": 100.0}
 #: DeePC QP method (DeePCConfig.solver) and tolerance used by the pipeline, handed to the
 #: controller as a DeePC built with this one (`deepc_factory`); on these shared 2-core
 #: machines the warm-started OSQP form at 1e-4 is the one that stays inside the 50 ms budget.
@@ -89,8 +97,11 @@ class Scenario:
     outputs: tuple = POINT_NAMES
 
     def controller_params(self) -> dict:
-        """The deepc_controller parameters of this scenario."""
-        return {**CONTROLLER_DEFAULTS[self.dof], **self.controller}
+        """The deepc_controller parameters of this scenario (noise-dependent defaults)."""
+        base = dict(CONTROLLER_DEFAULTS[self.dof])
+        if self.noise > 0:
+            base.update(NOISY_DEFAULTS)
+        return {**base, **self.controller}
 
     def reference(self, t0: float = 0.0, start=None) -> CircleReference:
         """The circle (joins at phase 0, counter-clockwise)."""
