@@ -135,13 +135,14 @@ def test_sigma_zero_shortcut_is_the_exact_optimum_when_its_multipliers_allow_it(
     assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost  # (the optimal u need not be unique)
 
 
-def test_shortcut_is_rejected_when_a_multiplier_exceeds_lambda_y():
-    """Same data, small lambda_y: matching y_ini exactly costs more than lambda_y per unit,
-    so the optimum has sigma != 0; the solver must notice and solve the soft problem."""
+@pytest.mark.parametrize("lambda_y", [0.05, 0.5])
+def test_sigma_rows_whose_multipliers_exceed_lambda_y_are_freed_and_the_result_is_exact(lambda_y):
+    """Same data, small lambda_y: matching y_ini exactly costs more than lambda_y per unit on
+    some rows, so the optimum has sigma != 0 there; the solver frees exactly those rows."""
     data, u_ini, y_ini, r = _lti_instance(0, T=120)
-    ctrl = DeePC(data, _config(lambda_y=0.05, lambda_g=0.5))
+    ctrl = DeePC(data, _config(lambda_y=lambda_y, lambda_g=0.5))
     sol = ctrl.solve(u_ini, y_ini, r)
-    assert sol.status == "solved" and sol.info["route"] == "soft"
+    assert sol.status == "solved" and sol.info["route"] == "sigma_partial"
     assert np.abs(sol.sigma).sum() > 1e-4
     ref_cost, *_ = solve_reference_of(ctrl, u_ini, y_ini, r)
     assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost

@@ -46,6 +46,11 @@ SOLVERS = ("dense", "osqp")
 #: [Up; Yp] counts as full row rank (sigma = 0 always feasible) above this relative
 #: singular value; below it the dense solver does not try the sigma = 0 variant first.
 PENALTY_RANK_TOL = 1e-10
+#: Rounds of the exact-penalty active set on the sigma rows before the soft problem is solved,
+#: and how many of its variants (one CondensedQP per set of free sigma rows) are kept.
+PENALTY_ROUNDS = 3
+GOOD = ("solved", "solved_inaccurate")
+PENALTY_VARIANT_CACHE = 16
 
 _OSQP_STATUS = {
     osqp.SolverStatus.OSQP_SOLVED: "solved",
@@ -172,6 +177,11 @@ def _bound(b, dim: int, name: str, default: float) -> np.ndarray:
     return a
 
 
+def _timed_out(qp: CondensedQP) -> QPResult:
+    """The answer of a solve that had no time left (g = 0, status 'time_limit')."""
+    return QPResult(np.zeros(qp.c), math.inf, "time_limit", 0, 0, math.inf)
+
+
 class DeePC:
     """DeePC controller core: the QP of (6.3) built once, solved per control step (contract)."""
 
@@ -217,25 +227,50 @@ class DeePC:
         tries it first and falls back to the soft problem when that check fails.
         """
         cfg, d = self.config, self.data
+        rows = np.arange(cfg.t_ini * self.p)
+        none = rows[:0]
         hard = cfg.lambda_y == math.inf
         soft = not hard and cfg.lambda_y > 0
-        self._dense = self._condensed(hard, soft)
-        self._dense_hard = None
+        # the problem itself: sigma rows all soft, all hard (lambda_y = inf) or absent (0)
+        self._dense = self._condensed(rows if hard else none, rows if soft else none)
+        self._penalty_variants = None  # {soft rows J: variant}, when the shortcut applies
         if soft:
             E = np.vstack([d.Up, d.Yp])
             sv = np.linalg.svd(E, compute_uv=False)
             if E.shape[0] <= E.shape[1] and sv[-1] > PENALTY_RANK_TOL * sv[0]:
-                self._dense_hard = self._condensed(True, False)
+                self._penalty_variants = {}
 
-    def _condensed(self, hard: bool, soft: bool) -> dict:
-        """One condensed variant: its CondensedQP and how to assemble the per-call vectors."""
+    def _variant(self, J: np.ndarray) -> dict:
+        """The variant with sigma_j free (cost lambda_y |sigma_j|) for j in J, zero elsewhere."""
+        key = J.tobytes()
+        var = self._penalty_variants.get(key)
+        if var is None:
+            if len(self._penalty_variants) >= PENALTY_VARIANT_CACHE:
+                self._penalty_variants.pop(next(iter(self._penalty_variants)))
+            rows = np.arange(self.config.t_ini * self.p)
+            var = self._condensed(np.setdiff1d(rows, J), J)
+            self._penalty_variants[key] = var
+        return var
+
+    @property
+    def _dense_hard(self):
+        """The sigma = 0 variant, or None when the exact-penalty shortcut does not apply."""
+        return None if self._penalty_variants is None else self._variant(np.zeros(0, int))
+
+    def _condensed(self, eq_rows, soft_rows) -> dict:
+        """One condensed variant: its CondensedQP and how to assemble the per-call vectors.
+
+        eq_rows: rows of Yp held as equalities (sigma_j = 0); soft_rows: rows with a free
+        sigma_j at cost lambda_y |sigma_j|; rows in neither have a free, costless sigma_j.
+        """
         cfg, d = self.config, self.data
-        m, p, n, t = self.m, self.p, cfg.n, cfg.t_ini
-        eq = [d.Up] + ([d.Yp] if hard else [])
-        ny = t * p if soft else 0  # sigma rows of w (only when they carry a cost)
+        m, p, n = self.m, self.p, cfg.n
+        eq_rows, soft_rows = np.asarray(eq_rows, int), np.asarray(soft_rows, int)
+        eq = [d.Up] + ([d.Yp[eq_rows]] if eq_rows.size else [])
+        ny = soft_rows.size  # sigma rows of w (only those that carry a cost)
         nu_, nyf = n * m, n * p
         rf = ny + nu_ + nyf
-        Z = np.vstack(eq + ([d.Yp] if soft else []) + [d.Uf, d.Yf])
+        Z = np.vstack(eq + ([d.Yp[soft_rows]] if ny else []) + [d.Uf, d.Yf])
         re = sum(a.shape[0] for a in eq)
         P = np.zeros((rf, rf))
         iu, iy = slice(ny, ny + nu_), slice(ny + nu_, rf)
@@ -244,7 +279,7 @@ class DeePC:
         A_rows, grp, lam = [], [], []
         ng = 0
         b_parts = []  # (kind, rows) to assemble the per-call offsets b
-        if soft:  # lambda_y |sigma_j|: one group per row
+        if ny:  # lambda_y |sigma_j|: one group per row
             A_rows.append(np.eye(ny, rf))
             grp.append(ng + np.arange(ny))
             lam.append(np.full(ny, cfg.lambda_y))
@@ -285,7 +320,7 @@ class DeePC:
             cfg.lambda_g,
             blocks=blocks,
         )
-        return dict(qp=qp, hard=hard, soft=soft, ny=ny, b_parts=b_parts)
+        return dict(qp=qp, ny=ny, b_parts=b_parts, eq_rows=eq_rows, soft_rows=soft_rows)
 
     @property
     def _qp(self) -> CondensedQP:
@@ -302,13 +337,13 @@ class DeePC:
         for kind, size in var["b_parts"]:
             part = np.zeros(size)
             if kind == "sigma":
-                part[:] = y_ini.reshape(-1)
+                part[:] = y_ini.reshape(-1)[var["soft_rows"]]
             elif kind == "du":
                 part[:m] = u_ini[-1]
             else:
                 part[:p] = -y_ini[-1]
             b.append(part)
-        b0 = [u_ini.reshape(-1)] + ([y_ini.reshape(-1)] if var["hard"] else [])
+        b0 = [u_ini.reshape(-1), y_ini.reshape(-1)[var["eq_rows"]]]
         return QPVectors(
             q=q,
             b=np.concatenate(b) if b else np.zeros(0),
@@ -316,42 +351,55 @@ class DeePC:
             const=float(np.einsum("ki,ij,kj->", r, self.Q, r)),
         )
 
-    def _solve_penalty_shortcut(self, u_ini, y_ini, r, time_limit):
-        """(QPResult, vectors) of the sigma = 0 variant if it is the optimum of (6.3), else None.
+    def _solve_penalty_shortcut(self, u_ini, y_ini, r, deadline):
+        """Exact penalty, as an active set on the sigma rows: (QPResult, vectors, variant, route).
 
-        Also returns None with the time spent when it does not apply, so the caller can
-        hand the rest of the budget to the soft problem.
+        Solve with sigma_j = 0 on all rows; while a multiplier of a row Yp_j g = y_j exceeds
+        lambda_y, free those sigma_j (cost lambda_y |sigma_j|) and solve again. A variant
+        whose remaining multipliers are all within lambda_y satisfies the optimality
+        conditions of (6.3) itself (to the accuracy of its status: a 'solved_inaccurate'
+        variant gives a 'solved_inaccurate' answer, as the soft problem would, only sooner).
+        Returns (None, ...) when it gives up (the soft problem is then solved), or a
+        'time_limit' result when the deadline passed.
         """
-        var = self._dense_hard
-        v = self._dense_vectors(u_ini, y_ini, r, var)
-        res = var["qp"].solve(v, time_limit=time_limit)
-        if res.status == "time_limit":
-            return res, v, "time_limit"
-        nu_y = None if res.nu is None else res.nu[self.config.t_ini * self.m :]
-        if (
-            res.status == "solved"
-            and nu_y is not None
-            and np.all(np.isfinite(nu_y))
-            and float(np.abs(nu_y).max(initial=0.0)) <= self.config.lambda_y
-        ):
-            return res, v, "sigma_zero"
-        return None, None, "soft"
+        cfg = self.config
+        J = np.zeros(0, int)
+        for _ in range(PENALTY_ROUNDS):
+            var = self._variant(J)
+            v = self._dense_vectors(u_ini, y_ini, r, var)
+            left = None if deadline is None else deadline - time.perf_counter()
+            if left is not None and left <= 0:
+                return _timed_out(var["qp"]), v, var, "time_limit"
+            res = var["qp"].solve(v, time_limit=left)
+            if res.status == "time_limit":
+                return res, v, var, "time_limit"
+            nu = None if res.nu is None else res.nu[cfg.t_ini * self.m :]
+            if res.status not in GOOD or nu is None or not np.all(np.isfinite(nu)):
+                break
+            over = np.abs(nu) > cfg.lambda_y
+            if not over.any():
+                return res, v, var, "sigma_zero" if J.size == 0 else "sigma_partial"
+            if res.status != "solved":
+                break  # multipliers of an inaccurate point do not say which rows to free
+            J = np.union1d(J, var["eq_rows"][over])
+        return None, None, None, "soft"
 
     def _solve_dense(self, u_ini, y_ini, r) -> DeePCSolution:
         cfg, n, m, p, t = self.config, self.config.n, self.m, self.p, self.config.t_ini
         t0 = time.perf_counter()
-        res, route = None, "soft"
-        if self._dense_hard is not None:
-            res, v, route = self._solve_penalty_shortcut(u_ini, y_ini, r, cfg.time_limit)
-            qp = self._dense_hard["qp"]
+        deadline = None if cfg.time_limit is None else t0 + cfg.time_limit
+        res, var, route = None, self._dense, "soft"
+        if self._penalty_variants is not None:
+            res, v, var, route = self._solve_penalty_shortcut(u_ini, y_ini, r, deadline)
         if res is None:
-            left = None if cfg.time_limit is None else cfg.time_limit - (time.perf_counter() - t0)
+            var = self._dense
             v = self._dense_vectors(u_ini, y_ini, r)
-            qp = self._qp
+            left = None if deadline is None else deadline - time.perf_counter()
             if left is not None and left <= 0:
-                res = QPResult(np.zeros(qp.c), math.inf, "time_limit", 0, 0, math.inf)
+                res = _timed_out(var["qp"])
             else:
-                res = qp.solve(v, time_limit=left)
+                res = var["qp"].solve(v, time_limit=left)
+        qp = var["qp"]
         solve_time = time.perf_counter() - t0
         g = res.g
         info = {
@@ -366,8 +414,9 @@ class DeePC:
         uu = np.clip((self.data.Uf @ g).reshape(n, m), self.u_min, self.u_max)
         yy = (self.data.Yf @ g).reshape(n, p)
         sigma = (self.data.Yp @ g).reshape(t, p) - y_ini
-        if self._dense["hard"] or route == "sigma_zero":
-            sigma = np.zeros((t, p)) if res.status == "solved" else sigma
+        if res.status == "solved" and var["eq_rows"].size:  # held rows: exactly zero
+            flat = sigma.reshape(-1)
+            flat[var["eq_rows"]] = 0.0
         return DeePCSolution(
             u=uu,
             y=yy,
