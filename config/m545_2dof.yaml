@@ -45,6 +45,8 @@ deepc_controller:
     # --- safety ---
     stale_timeout: 0.1     # inputs older than this [s] (2 periods) -> zero command, ERROR
     max_fallback_ticks: 5  # ticks that may reuse the last plan after a solver time-out/failure
+    max_tracking_error: 1.0  # [m] shovel-reference distance that stops the loop (zero
+                             # command, ERROR) until deactivate/activate; 0.0 = off
 
     # --- reference ---
     reference:

@@ -34,6 +34,7 @@ deepc_controller:
     # --- safety ---
     stale_timeout: 0.1
     max_fallback_ticks: 5
+    max_tracking_error: 1.0  # [m] stops the loop (zero, ERROR) until re-activated; 0.0 = off
 
     # --- reference ---
     reference:

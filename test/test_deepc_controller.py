@@ -156,11 +156,11 @@ class FakeSolver:
         self.resets += 1
 
 
-def make_loop(pairing="same", statuses=(), max_fallback_ticks=2, plan=None):
+def make_loop(pairing="same", statuses=(), max_fallback_ticks=2, plan=None, **kw):
     solver = FakeSolver(statuses=statuses, plan=plan)
     cfg = LoopConfig(
         m=2, p=2, t_ini=3, n=4, dt=DT, u_min=-U_MAX, u_max=U_MAX, stale_timeout=2 * DT,
-        max_fallback_ticks=max_fallback_ticks, pairing=pairing,
+        max_fallback_ticks=max_fallback_ticks, pairing=pairing, **kw,
     )  # fmt: skip
     return ControlLoop(solver, cfg), solver
 
@@ -210,6 +210,25 @@ def test_stale_or_non_finite_input_gives_zero_error_and_recovers():
     assert [r.mode for r in rec] == ["filling"] * 3 + ["deepc"]  # fresh T_ini history
     assert rec[-1].level == OK and len(solver.calls) == calls + 1
     assert loop.counts["stale"] == 2 and loop.counts["non_finite"] == 1
+
+
+def test_tracking_error_guard_latches_zero_command_until_a_new_loop():
+    loop, solver = make_loop(max_tracking_error=0.5)
+    ok = [loop.tick(k * DT, [k, -k], k * DT, np.zeros((4, 2)), point=[5.0, 0.0],
+                    point_ref=[5.3, 0.0]) for k in range(6)]  # fmt: skip
+    assert ok[-1].mode == "deepc" and np.any(ok[-1].u)  # 0.3 m: within the guard
+    far = loop.tick(6 * DT, [6, -6], 6 * DT, np.zeros((4, 2)), point=[5.0, 0.0],
+                    point_ref=[5.0, 0.6])  # fmt: skip
+    assert far.mode == "stopped" and far.level == ERROR and not np.any(far.u)
+    assert "tracking error 0.600 m" in far.message
+    calls = len(solver.calls)
+    # latched: back near the reference, fresh measurements, still zero and no solve
+    later = [loop.tick(k * DT, [k, -k], k * DT, np.zeros((4, 2)), point=[5.0, 0.0],
+                       point_ref=[5.0, 0.0]) for k in range(7, 15)]  # fmt: skip
+    assert all(r.mode == "stopped" and not np.any(r.u) for r in later)
+    assert len(solver.calls) == calls and loop.counts["tracking_error_stops"] == 1
+    with pytest.raises(ValueError, match="max_tracking_error"):
+        make_loop(max_tracking_error=0.0)
 
 
 def test_fallback_walks_the_previous_plan_then_stops_with_error():

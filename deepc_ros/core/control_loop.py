@@ -50,6 +50,9 @@ class LoopConfig:
     stale_timeout: float
     max_fallback_ticks: int
     pairing: str = "next"
+    #: shovel-point tracking error [m] that stops the loop for good (zero command, ERROR)
+    #: until a new loop is started (the node: deactivate/activate); inf = no guard
+    max_tracking_error: float = math.inf
 
     def __post_init__(self):
         for name in ("m", "p", "t_ini", "n"):
@@ -61,6 +64,10 @@ class LoopConfig:
             raise ValueError(f"stale timeout must be > 0 s, got {self.stale_timeout}")
         if int(self.max_fallback_ticks) < 0:
             raise ValueError(f"max_fallback_ticks must be >= 0, got {self.max_fallback_ticks}")
+        if not (self.max_tracking_error > 0.0):
+            raise ValueError(
+                f"max_tracking_error must be > 0 m (inf: off), got {self.max_tracking_error}"
+            )
         if self.pairing not in PAIRINGS:
             raise ValueError(f"pairing must be one of {', '.join(PAIRINGS)}, got {self.pairing}")
         lo = np.broadcast_to(np.asarray(self.u_min, dtype=float), (self.m,)).copy()
@@ -130,6 +137,7 @@ class ControlLoop:
         self._last_t = None
         self._faulted = False
         self._tracking = False
+        self._tripped = ""  # message of the tracking-error guard once it has tripped
         self.counts = {
             "ticks": 0,
             "solves": 0,
@@ -137,6 +145,7 @@ class ControlLoop:
             "zero_after_fallback": 0,
             "stale": 0,
             "non_finite": 0,
+            "tracking_error_stops": 0,
         }
         self.status_counts: dict[str, int] = {}
         self._log_points: list[np.ndarray] = []
@@ -187,7 +196,9 @@ class ControlLoop:
         if self._last_t is not None and t < self._last_t:
             self.reset()  # the clock jumped back (simulation reset): old history is void
         self._last_t = t
-        res = self._decide(t, y, y_time, r)
+        res = self._guard(point, point_ref)
+        if res is None:
+            res = self._decide(t, y, y_time, r)
         u = np.clip(np.asarray(res.u, dtype=float), self.cfg.u_min, self.cfg.u_max)
         if not np.all(np.isfinite(u)):  # unreachable by construction; a last guard
             u = self.zero
@@ -197,6 +208,25 @@ class ControlLoop:
             self._u.append(u.copy())
         self._log(res, point, point_ref)
         return res
+
+    def _guard(self, point, point_ref) -> TickResult | None:
+        """Zero command and ERROR, latched, once the shovel is too far from its reference.
+
+        A plan that drives the arm away from the data's region (the prediction no longer
+        holds) would otherwise keep commanding it; only a new loop clears the trip.
+        """
+        if not self._tripped and self._tracking and point is not None and point_ref is not None:
+            e = float(np.linalg.norm(np.asarray(point, float) - np.asarray(point_ref, float)))
+            if math.isfinite(e) and e > self.cfg.max_tracking_error:
+                self._tripped = (
+                    f"tracking error {e:.3f} m > max_tracking_error "
+                    f"{self.cfg.max_tracking_error:g} m: stopped until re-activated"
+                )
+                self.counts["tracking_error_stops"] = 1
+        if not self._tripped:
+            return None
+        self.reset()
+        return TickResult(self.zero, "stopped", ERROR, self._tripped + " -> zero command")
 
     def _decide(self, t, y, y_time, r) -> TickResult:
         cfg = self.cfg

@@ -82,6 +82,12 @@ PARAMETERS = (
     ("time_limit", 0.04, "solver time budget per tick (s); 0 = no deadline"),
     ("stale_timeout", 0.1, "inputs older than this (s) are stale -> zero command"),
     ("max_fallback_ticks", 5, "ticks that may reuse the previous plan after a solver failure"),
+    (
+        "max_tracking_error",
+        1.0,
+        "shovel-reference distance (m) that stops the loop (zero, ERROR) until re-activated; "
+        "0 = off",
+    ),
     ("reference.type", "circle", "circle (built in) or topic (stamped nav_msgs/Path)"),
     ("reference.center", [5.5, 0.5], "circle centre [x, z] in the cabin frame (m)"),
     ("reference.radius", 0.5, "circle radius (m)"),
@@ -257,6 +263,7 @@ class DeePCController(Node):
                 stale_timeout=s["stale_timeout"],
                 max_fallback_ticks=s["max_fallback_ticks"],
                 pairing=s["pairing"],
+                max_tracking_error=s["max_tracking_error"] or math.inf,
             )
             loop = ControlLoop(solver, loop_cfg)
             self.settings, self.data, self.solver, self.loop = s, data, solver, loop
