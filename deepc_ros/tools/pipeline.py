@@ -59,6 +59,13 @@ CONTROLLER_DEFAULTS = {2: dict(_DEEPC_DEFAULTS), 4: dict(_DEEPC_DEFAULTS)}
 #: regularisation and a softer sigma (thesis §5.2.3). Measured at eta = 0.02 (2-DOF, R 0.5 m):
 #: c_prec about 0.14 m with these, 0.37 m with the noise-free defaults (T_ini = 10).
 NOISY_DEFAULTS = {"t_ini": 20, "lambda_g": 30.0, "lambda_y": 100.0}
+#: Hankel windows build_hankel picks by fitness (a mosaic Hankel matrix of that many pieces,
+#: same hr_y). Two pieces, measured noise-free on five circles (R 0.4-0.8 m, T 15-30 s, 30 s
+#: tracking, 45 ms deadline): c_prec 0.019-0.033 m and e_max 0.05-0.12 m, against 0.03-1.3 m
+#: with one window (which fails on R 0.8 / 15 s and R 0.4 / 15 s) and 0.67 m with three on
+#: R 0.8 / 15 s. With noise one window did better (no setting met the target, see README).
+AUTO_WINDOWS = 2
+NOISY_AUTO_WINDOWS = 1
 #: DeePC QP method (DeePCConfig.solver) and tolerance used by the pipeline, handed to the
 #: controller as a DeePC built with this one (`deepc_factory`); on these shared 2-core
 #: machines the warm-started OSQP form at 1e-4 is the one that stays inside the 50 ms budget.
@@ -84,8 +91,9 @@ class Scenario:
     noise: float = 0.0  #: eta of (5.9) in collection and tracking
     seed: int = 0
     collect_duration: float = 60.0  #: excitation [s]
-    #: build_hankel: number of windows chosen automatically for hr_y, or None: the whole bag
-    auto_windows: int | None = 1
+    #: build_hankel: number of windows chosen automatically for hr_y (0: the scenario's
+    #: default, AUTO_WINDOWS or NOISY_AUTO_WINDOWS), or None: the whole bag
+    auto_windows: int | None = 0
     hr_y: float = 2.5
     lead_in: float = 3.0  #: s to blend from rest onto the circle
     #: frozen shovel angle / telescope during *tracking* in 2-DOF (None: simulator default);
@@ -95,6 +103,12 @@ class Scenario:
     controller: dict = field(default_factory=dict)  #: overrides of CONTROLLER_DEFAULTS
     #: DeePC outputs: the shovel point, optionally joint angles (held references, damping)
     outputs: tuple = POINT_NAMES
+
+    def windows(self) -> int | None:
+        """Number of Hankel windows build_hankel selects (None: the whole bag)."""
+        if self.auto_windows == 0:
+            return NOISY_AUTO_WINDOWS if self.noise > 0 else AUTO_WINDOWS
+        return self.auto_windows
 
     def controller_params(self) -> dict:
         """The deepc_controller parameters of this scenario (noise-dependent defaults)."""
@@ -229,8 +243,8 @@ def build(sc: Scenario, bags, out: str | Path, report_dir: str | Path | None = N
 
     p = sc.controller_params()
     kwargs = {}
-    if sc.auto_windows:
-        kwargs = {"auto_windows": int(sc.auto_windows), "hr_y": sc.hr_y}
+    if sc.windows():
+        kwargs = {"auto_windows": int(sc.windows()), "hr_y": sc.hr_y}
     try:
         return build_artifact(
             [str(b) for b in bags],
