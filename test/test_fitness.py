@@ -216,3 +216,29 @@ def test_select_windows_prefers_covering_and_complementary_windows(circle):
     assert len(fit.select_windows(feats, spans, 4)) == 3
     with pytest.raises(ValueError):
         fit.select_windows(feats, spans, 0)
+
+
+def _lti(seed, T, a):
+    """Noise-free trajectory of a stable 1-input, 1-output second-order system (pole a)."""
+    rng = np.random.default_rng(seed)
+    u = rng.normal(size=(T, 1))
+    y = np.zeros((T, 1))
+    for k in range(2, T):
+        y[k] = 2 * a * y[k - 1] - a * a * y[k - 2] + 0.5 * u[k - 1]
+    return u, y
+
+
+def test_prediction_error_tells_the_right_model_from_a_wrong_one():
+    from deepc_ros.core.hankel import HankelData
+
+    u, y = _lti(0, 400, 0.8)
+    t = np.arange(400) * 0.05
+    right = HankelData.from_trajectories(u[:200], y[:200], 4, 6, dt=0.05)
+    uw, yw = _lti(1, 200, 0.3)  # a different system
+    wrong = HankelData.from_trajectories(uw, yw, 4, 6, dt=0.05)
+    held_out = [(t[0], t[199])]  # only the second half of the recording is scored
+    e_right = fit.prediction_error(right, t, u, y, exclude=held_out)
+    e_wrong = fit.prediction_error(wrong, t, u, y, exclude=held_out)
+    assert e_right < 1e-4 * np.abs(y).mean() and e_wrong > 0.1 * np.abs(y).mean()
+    # nothing left to score: nan, not a misleading number
+    assert math.isnan(fit.prediction_error(right, t, u, y, exclude=[(t[0], t[-1])]))

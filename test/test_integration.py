@@ -3,10 +3,10 @@
 Each closed-loop run is 15-20 s of simulated tracking (lockstep, about real time on two
 loaded cores). Bounds (measured values in the README / the lead's report):
 
-* 2-DOF, circle R = 0.5 m, T = 20 s about (5.5, 0.5) m: c_prec <= 0.05 m, e_max <= 0.15 m,
-  with measurement noise eta = 0.02 (c_prec on the true shovel point) only <= NOISE_BOUND;
-* 4-DOF, same circle: c_prec <= C_PREC_4DOF (target 0.10 m not met yet);
-* fresh collection: c_prec <= C_PREC_FRESH (at the 0.05 m target, not reliably below);
+* 2-DOF, circle R = 0.5 m, T = 20 s about (5.5, 0.5) m: c_prec <= 0.05 m, e_max <= 0.15 m
+  (the targets), from the sample bag and from a fresh collection; with measurement noise
+  eta = 0.02 (c_prec on the true shovel point) only <= NOISE_BOUND;
+* 4-DOF, same circle: c_prec <= C_PREC_4DOF (target 0.10 m; measured 0.080 m);
 * the baselines run through the same node (their ranking is reported, not asserted);
 * lambda_u = lambda_a = 100 put less energy into the 1-2 Hz chassis band than 0 (Fig. 6.2);
 * shovel-angle mismatch (data at 0 deg, tracking at 45 deg, Fig. 6.5): still tracks, within
@@ -28,10 +28,11 @@ ROOT = Path(__file__).resolve().parents[1]
 BAG_2DOF = ROOT / "bags" / "m545_2dof"
 BAG_4DOF = ROOT / "bags" / "m545_4dof"
 C_PREC_2DOF, E_MAX_2DOF = 0.05, 0.15  # the targets, met on the sample bag's data
-#: Regression guards where the target is not met yet (measured: fresh 60 s collection
-#: c_prec 0.050 m / e_max 0.150 m; 4-DOF c_prec 0.23-0.26 m against the 0.10 m target).
-C_PREC_FRESH, E_MAX_FRESH = 0.08, 0.25
-C_PREC_4DOF = 0.30
+#: Fresh 60 s collection: the targets (measured 0.021 m / 0.057 m in 40 s of tracking).
+C_PREC_FRESH, E_MAX_FRESH = C_PREC_2DOF, E_MAX_2DOF
+#: 4-DOF: target 0.10 m, measured 0.080 m on the sample bag; a little room for the solver's
+#: occasional time-out on a loaded machine.
+C_PREC_4DOF = 0.12
 MISMATCH_BOUND = 0.15
 NOISE_BOUND = 0.2  # eta = 0.02 misses the 0.05 m target so far (measured 0.14 m)
 #: A generous solver deadline: in lockstep the loop waits for the solve, so the closed loop

@@ -377,3 +377,43 @@ def select_windows(
             break
         chosen.append(best)
     return sorted(chosen, key=lambda i: (spans[i][0], spans[i][1]))
+
+
+# --- validation ---------------------------------------------------------------------------------
+#: Ridge of the held-out predictor, relative to the mean diagonal of A A'.
+PREDICTION_RIDGE = 1e-6
+
+
+def prediction_error(data, t, u, y, exclude=(), stride: int = 5) -> float:
+    """Held-out N-step prediction error of a Hankel artifact: mean ||y_pred - y|| per step.
+
+    For every trajectory of length T_ini + N in (t, u, y) (the whole recording on the control
+    grid, every `stride` samples) that does not overlap the `exclude` time spans (the
+    artifact's windows), g is the ridge least-norm solution of [Up; Yp; Uf] g = [u_ini;
+    y_ini; u_f] and the prediction is Yf g — the behaviour DeePC relies on, tested on data
+    it was not built from. Windows that score well by fitness can still predict badly (they
+    cover the circle but not the motions needed to track it); this is the check that
+    catches it. nan when no held-out trajectory remains.
+    """
+    t_ini, n = int(data.t_ini), int(data.n)
+    L = t_ini + n
+    A = np.vstack([data.Up, data.Yp, data.Uf])
+    AAt = A @ A.T
+    ridge = PREDICTION_RIDGE * float(np.trace(AAt)) / max(AAt.shape[0], 1)
+    M = data.Yf @ A.T @ np.linalg.inv(AAt + ridge * np.eye(AAt.shape[0]))
+    t, u, y = (np.asarray(a, dtype=float) for a in (t, u, y))
+    starts = []
+    for s in range(0, len(t) - L + 1, max(1, int(stride))):
+        t0, t1 = t[s], t[s + L - 1]
+        if not any(t0 <= b and t1 >= a for a, b in exclude):
+            starts.append(s)
+    if not starts:
+        return math.nan
+    idx = np.asarray(starts)[:, None] + np.arange(L)[None, :]
+    U, Y = u[idx], y[idx]  # (K, L, m), (K, L, p)
+    B = np.concatenate(
+        [U[:, :t_ini].reshape(len(starts), -1), Y[:, :t_ini].reshape(len(starts), -1),
+         U[:, t_ini:].reshape(len(starts), -1)], axis=1,
+    )  # fmt: skip
+    pred = (B @ M.T).reshape(len(starts), n, -1)
+    return float(np.linalg.norm(pred - Y[:, t_ini:], axis=2).mean())

@@ -60,12 +60,14 @@ CONTROLLER_DEFAULTS = {2: dict(_DEEPC_DEFAULTS), 4: dict(_DEEPC_DEFAULTS)}
 #: c_prec about 0.14 m with these, 0.37 m with the noise-free defaults (T_ini = 10).
 NOISY_DEFAULTS = {"t_ini": 20, "lambda_g": 30.0, "lambda_y": 100.0}
 #: Hankel windows build_hankel picks by fitness (a mosaic Hankel matrix of that many pieces,
-#: same hr_y). Two pieces, measured noise-free on five circles (R 0.4-0.8 m, T 15-30 s, 30 s
-#: tracking, 45 ms deadline): c_prec 0.019-0.033 m and e_max 0.05-0.12 m, against 0.03-1.3 m
-#: with one window (which fails on R 0.8 / 15 s and R 0.4 / 15 s) and 0.67 m with three on
-#: R 0.8 / 15 s. With noise one window did better (no setting met the target, see README).
-AUTO_WINDOWS = 2
-NOISY_AUTO_WINDOWS = 1
+#: same hr_y). Neither count is right for all data: noise-free, two pieces tracked four
+#: circles (R 0.4-0.8 m, T 15-30 s) with c_prec 0.02-0.03 m where one window reached up to
+#: 1.3 m, but on the 2-DOF sample bag two pieces diverge (1.45 m) and one tracks (0.026 m).
+#: So both are built and the one whose held-out N-step prediction error is lower is kept
+#: (fitness.prediction_error on the rest of the recording): it picked the better one in all
+#: five cases measured. With noise one window (no setting met the target, see README).
+AUTO_WINDOWS = (1, 2)
+NOISY_AUTO_WINDOWS = (1,)
 #: DeePC QP method (DeePCConfig.solver) and tolerance used by the pipeline, handed to the
 #: controller as a DeePC built with this one (`deepc_factory`); on these shared 2-core
 #: machines the warm-started OSQP form at 1e-4 is the one that stays inside the 50 ms budget.
@@ -92,7 +94,7 @@ class Scenario:
     seed: int = 0
     collect_duration: float = 60.0  #: excitation [s]
     #: build_hankel: number of windows chosen automatically for hr_y (0: the scenario's
-    #: default, AUTO_WINDOWS or NOISY_AUTO_WINDOWS), or None: the whole bag
+    #: default, chosen among AUTO_WINDOWS or NOISY_AUTO_WINDOWS), or None: the whole bag
     auto_windows: int | None = 0
     hr_y: float = 2.5
     lead_in: float = 3.0  #: s to blend from rest onto the circle
@@ -104,11 +106,11 @@ class Scenario:
     #: DeePC outputs: the shovel point, optionally joint angles (held references, damping)
     outputs: tuple = POINT_NAMES
 
-    def windows(self) -> int | None:
-        """Number of Hankel windows build_hankel selects (None: the whole bag)."""
+    def windows(self) -> tuple[int, ...] | None:
+        """Candidate numbers of Hankel windows for build_hankel (None: the whole bag)."""
         if self.auto_windows == 0:
             return NOISY_AUTO_WINDOWS if self.noise > 0 else AUTO_WINDOWS
-        return self.auto_windows
+        return None if self.auto_windows is None else (int(self.auto_windows),)
 
     def controller_params(self) -> dict:
         """The deepc_controller parameters of this scenario (noise-dependent defaults)."""
@@ -238,28 +240,66 @@ def collect(sc: Scenario, out_dir: str | Path, progress=None) -> Path:
 
 
 def build(sc: Scenario, bags, out: str | Path, report_dir: str | Path | None = None, quiet=True):
-    """Hankel artifact from `bags` for this scenario's sizes and circle -> HankelData."""
-    from deepc_ros.tools.build_hankel import BuildError, build_artifact
+    """Hankel artifact from `bags` for this scenario's sizes and circle -> HankelData.
+
+    With several candidate window counts (Scenario.windows) each is built and the one with
+    the lowest held-out prediction error is written (`held_out_error`).
+    """
+    from deepc_ros.tools.build_hankel import BuildError, build_from_series, read_bags
 
     p = sc.controller_params()
-    kwargs = {}
-    if sc.windows():
-        kwargs = {"auto_windows": int(sc.windows()), "hr_y": sc.hr_y}
+    bags = [str(b) for b in bags]
+    common = dict(
+        t_ini=int(p["t_ini"]),
+        n=int(p["n"]),
+        dt=0.05,
+        inputs=ACTIVE_JOINTS[sc.dof],
+        outputs=tuple(sc.outputs),
+        reference=sc.reference(),
+    )
+    choices = sc.windows()
     try:
-        return build_artifact(
-            [str(b) for b in bags],
-            str(out),
-            t_ini=int(p["t_ini"]),
-            n=int(p["n"]),
-            dt=0.05,
-            inputs=ACTIVE_JOINTS[sc.dof],
-            outputs=tuple(sc.outputs),
-            reference=sc.reference(),
-            report_dir=report_dir,
-            **kwargs,
+        series = read_bags(bags)
+        if choices is None:
+            return build_from_series(series, bags, str(out), report_dir=report_dir, **common)
+        k = choices[0]
+        if len(choices) > 1:
+            scored = []
+            for c in choices:
+                d = build_from_series(series, bags, None, auto_windows=c, hr_y=sc.hr_y, **common)
+                scored.append((held_out_error(d, series, bags), c))
+            k = min(scored, key=lambda e: (not math.isfinite(e[0]), e[0]))[1]
+        return build_from_series(
+            series, bags, str(out), auto_windows=k, hr_y=sc.hr_y, report_dir=report_dir, **common
         )
     except BuildError as exc:
         raise PipelineError(f"build_hankel: {exc}") from None
+
+
+def held_out_error(data, series_list, sources) -> float:
+    """Mean held-out N-step prediction error [output units] of `data` over the recordings.
+
+    Every recording is put on the control grid whole; the artifact's own windows are
+    excluded (fitness.prediction_error). nan if no recording can be gridded whole.
+    """
+    from deepc_ros.core.fitness import prediction_error
+    from deepc_ros.core.resample import ResampleError, align_window, data_span
+    from deepc_ros.tools.build_hankel import _roles_needed
+
+    inputs, outputs = data.input_names, data.output_names
+    errors = []
+    for series, source in zip(series_list, sources, strict=True):
+        try:
+            lo, hi = data_span(series, list(_roles_needed(inputs, outputs)))
+            t, u, y = align_window(series, lo, hi, data.dt, inputs, outputs)
+        except ResampleError:
+            continue  # a gap: this recording cannot be scored as one piece
+        spans = [(w["start"], w["stop"]) for w in data.meta.get("windows", [])
+                 if w.get("bag") == source]  # fmt: skip
+        e = prediction_error(data, t, u, y, exclude=spans)
+        if math.isfinite(e):
+            errors.append(e)
+    return float(np.mean(errors)) if errors else math.nan
 
 
 @dataclass
