@@ -63,6 +63,10 @@ def test_procedure_on_the_sample_bag_writes_best_and_sweeps(tmp_path):
     doc = json.loads((out / "tune.json").read_text())
     stages = [e["stage"] for e in doc["evaluations"]]
     assert stages.count("lambda_y") == 2 and stages.count("lambda_g") == 2
+    # both horizon candidates (the delay rule's T_ini = N and the defaults) were tried
+    hor = {(e["params"]["t_ini"], e["params"]["n"]) for e in doc["evaluations"]
+           if e["stage"] == "horizon"}  # fmt: skip
+    assert hor == {(tune.delay_horizon(), tune.delay_horizon()), (10, 20)}
     lg = {e["params"]["lambda_g"]: e["metrics"]["c_prec"] for e in doc["evaluations"]
           if e["stage"] == "lambda_g"}  # fmt: skip
     # over-regularisation (lambda_g = 100) tracks worse than lambda_g = 1 (thesis Fig. 5.6)

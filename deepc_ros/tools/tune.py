@@ -218,10 +218,19 @@ def run_procedure(args) -> dict:
     """Thesis §5.2.4 step by step; returns the best record."""
     sc, bags, out = _prepare(args)
     ev = Evaluator(sc, bags, out, args.budget, quiet=args.quiet)
+    from deepc_ros.tools.pipeline import CONTROLLER_DEFAULTS
+
+    # horizons: the thesis's rule (T_ini = N from the valve delay) against the pipeline's
+    # defaults (T_ini = 10, N = 20: better on this simulator at hr_y = 2.5, see README)
     k = delay_horizon()
-    best = {"t_ini": k, "n": k}
+    dflt = CONTROLLER_DEFAULTS[sc.dof]
+    cands = [{"t_ini": k, "n": k}, {"t_ini": int(dflt["t_ini"]), "n": int(dflt["n"])}]
+    cands = [c for i, c in enumerate(cands) if c not in cands[:i]]
     if not args.quiet:
-        print(f"{PROG}: T_ini = N = {k} from the valve delay; T from hr_y = 2.5")
+        print(f"{PROG}: T_ini = N = {k} from the valve delay, or the defaults; T from hr_y 2.5")
+    h_recs = [ev(c, 2.5, "horizon") for c in cands]
+    h_best = min(h_recs, key=_c)["params"]
+    best = {"t_ini": h_best["t_ini"], "n": h_best["n"]}
     # lambda_y: smallest value whose mean ||sigma||_1 meets the target
     ly_recs = [ev({**best, "lambda_y": ly}, 2.5, "lambda_y") for ly in sorted(args.lambda_y)]
     ok = [r for r in ly_recs if r["metrics"].get("sigma_l1_avg", math.inf) <= args.sigma_target]
@@ -241,7 +250,7 @@ def run_procedure(args) -> dict:
             hr_best = hr
     # then Q/R (Q fixed, R scaled)
     r_recs = [ev({**best, "R": [rv]}, hr_best, "R") for rv in sorted(args.r_values)]
-    best_rec = min(r_recs + lg_recs + hr_recs, key=_c)
+    best_rec = min(r_recs + lg_recs + hr_recs + h_recs, key=_c)
     plot_sweeps(out, ly_recs, lg_recs, hr_recs, args.budget)
     _finish(out, ev, best_rec)
     return best_rec
