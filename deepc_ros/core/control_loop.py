@@ -28,11 +28,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from deepc_ros.core import metrics
+from deepc_ros.core.deepc import GOOD_STATUSES
 
 #: Health levels, numerically equal to diagnostic_msgs/DiagnosticStatus OK, WARN, ERROR.
 OK, WARN, ERROR = 0, 1, 2
 #: Solver statuses whose solution is used.
-GOOD_STATUSES = ("solved", "solved_inaccurate")
 PAIRINGS = ("next", "same")
 
 

@@ -40,6 +40,8 @@ from deepc_ros.core.hankel import HankelData
 from deepc_ros.core.qp_dense import CondensedQP, QPResult, QPVectors
 
 STATUSES = ("solved", "solved_inaccurate", "time_limit", "infeasible", "failed")
+#: The statuses whose plan may be used: a (possibly inaccurate) optimum.
+GOOD_STATUSES = ("solved", "solved_inaccurate")
 #: 'dense': the exact structure-exploiting solver of qp_dense (default); 'osqp': the
 #: straightforward sparse OSQP formulation (kept as the reference point of the benchmark).
 SOLVERS = ("dense", "osqp")
@@ -49,7 +51,6 @@ PENALTY_RANK_TOL = 1e-10
 #: Rounds of the exact-penalty active set on the sigma rows before the soft problem is solved,
 #: and how many of its variants (one CondensedQP per set of free sigma rows) are kept.
 PENALTY_ROUNDS = 3
-GOOD = ("solved", "solved_inaccurate")
 PENALTY_VARIANT_CACHE = 16
 
 _OSQP_STATUS = {
@@ -142,7 +143,7 @@ class DeePCSolution:
     @property
     def ok(self) -> bool:
         """True when the plan is a (possibly inaccurate) optimum."""
-        return self.status in ("solved", "solved_inaccurate")
+        return self.status in GOOD_STATUSES
 
 
 def _weight(w, dim: int, name: str) -> np.ndarray:
@@ -177,9 +178,12 @@ def _bound(b, dim: int, name: str, default: float) -> np.ndarray:
     return a
 
 
-def _timed_out(qp: CondensedQP) -> QPResult:
-    """The answer of a solve that had no time left (g = 0, status 'time_limit')."""
-    return QPResult(np.zeros(qp.c), math.inf, "time_limit", 0, 0, math.inf)
+def _solve_until(qp: CondensedQP, v: QPVectors, deadline) -> QPResult:
+    """qp.solve with the time left until `deadline` (None: none); 'time_limit' if none left."""
+    left = None if deadline is None else deadline - time.perf_counter()
+    if left is not None and left <= 0:
+        return QPResult(np.zeros(qp.c), math.inf, "time_limit", 0, 0, math.inf)
+    return qp.solve(v, time_limit=left)
 
 
 class DeePC:
@@ -367,14 +371,11 @@ class DeePC:
         for _ in range(PENALTY_ROUNDS):
             var = self._variant(J)
             v = self._dense_vectors(u_ini, y_ini, r, var)
-            left = None if deadline is None else deadline - time.perf_counter()
-            if left is not None and left <= 0:
-                return _timed_out(var["qp"]), v, var, "time_limit"
-            res = var["qp"].solve(v, time_limit=left)
+            res = _solve_until(var["qp"], v, deadline)
             if res.status == "time_limit":
                 return res, v, var, "time_limit"
             nu = None if res.nu is None else res.nu[cfg.t_ini * self.m :]
-            if res.status not in GOOD or nu is None or not np.all(np.isfinite(nu)):
+            if res.status not in GOOD_STATUSES or nu is None or not np.all(np.isfinite(nu)):
                 break
             over = np.abs(nu) > cfg.lambda_y
             if not over.any():
@@ -394,11 +395,7 @@ class DeePC:
         if res is None:
             var = self._dense
             v = self._dense_vectors(u_ini, y_ini, r)
-            left = None if deadline is None else deadline - time.perf_counter()
-            if left is not None and left <= 0:
-                res = _timed_out(var["qp"])
-            else:
-                res = var["qp"].solve(v, time_limit=left)
+            res = _solve_until(var["qp"], v, deadline)
         qp = var["qp"]
         solve_time = time.perf_counter() - t0
         g = res.g

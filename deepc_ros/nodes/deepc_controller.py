@@ -139,6 +139,19 @@ def _vector(name: str, values, size: int) -> np.ndarray | None:
     return a
 
 
+def _circle(s: dict, **kwargs) -> CircleReference:
+    """The circle of the `reference.*` settings (ValueError naming a bad value)."""
+    return CircleReference(
+        s["reference.center"],
+        s["reference.radius"],
+        s["reference.period"],
+        phase=s["reference.phase"],
+        direction=s["reference.direction"],
+        lead_in=s["reference.lead_in"],
+        **kwargs,
+    )
+
+
 class DeePCController(Node):
     """Managed node running DeePC at 1/dt Hz on the arm's joint velocity commands."""
 
@@ -216,14 +229,7 @@ class DeePCController(Node):
         s["time_limit"] = float(s["time_limit"]) if s["time_limit"] > 0.0 else None
         s["joints"], s["outputs"] = joints, outputs
         if s["reference.type"] == "circle":  # check now, not at the first tick
-            CircleReference(
-                s["reference.center"],
-                s["reference.radius"],
-                s["reference.period"],
-                phase=s["reference.phase"],
-                direction=s["reference.direction"],
-                lead_in=s["reference.lead_in"],
-            )
+            _circle(s)
         return s
 
     # -------------------------------------------------------------- lifecycle
@@ -407,16 +413,7 @@ class DeePCController(Node):
         if self._reference is not None and t < self._reference.t0:
             self._reference = None  # the clock went back (simulation reset): start again
         if self._reference is None and np.all(np.isfinite(self._point)):
-            self._reference = CircleReference(
-                s["reference.center"],
-                s["reference.radius"],
-                s["reference.period"],
-                phase=s["reference.phase"],
-                direction=s["reference.direction"],
-                lead_in=s["reference.lead_in"],
-                start=self._point,
-                t0=t,
-            )
+            self._reference = _circle(s, start=self._point, t0=t)
         return self._reference
 
     def _on_tick(self) -> None:

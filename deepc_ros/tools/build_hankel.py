@@ -166,7 +166,7 @@ def describe_reference(reference) -> dict | None:
 
 
 # --- building --------------------------------------------------------------------------------
-def _roles_needed(inputs, outputs) -> dict[str, list[str]]:
+def roles_needed(inputs, outputs) -> dict[str, list[str]]:
     need: dict[str, list[str]] = {}
     for kind, names in (("input", inputs), ("output", outputs)):
         for name in names:
@@ -361,7 +361,7 @@ def build_from_series(
         if len(set(names)) != len(names):
             raise BuildError(f"--{what} lists a channel twice: {','.join(names)}")
     try:
-        need = _roles_needed(inputs, outputs)
+        need = roles_needed(inputs, outputs)
     except ValueError as exc:
         raise BuildError(str(exc)) from None
     if auto_windows is not None and windows:

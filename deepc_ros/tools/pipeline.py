@@ -28,6 +28,7 @@ import numpy as np
 
 from deepc_ros.core import metrics
 from deepc_ros.core.channels import ACTIVE_JOINTS, POINT_NAMES
+from deepc_ros.core.deepc import GOOD_STATUSES
 from deepc_ros.core.reference import CircleReference
 from deepc_ros.sim.m545 import (
     RECOMMENDED_CIRCLE,
@@ -284,13 +285,13 @@ def held_out_error(data, series_list, sources) -> float:
     """
     from deepc_ros.core.fitness import prediction_error
     from deepc_ros.core.resample import ResampleError, align_window, data_span
-    from deepc_ros.tools.build_hankel import _roles_needed
+    from deepc_ros.tools.build_hankel import roles_needed
 
     inputs, outputs = data.input_names, data.output_names
     errors = []
     for series, source in zip(series_list, sources, strict=True):
         try:
-            lo, hi = data_span(series, list(_roles_needed(inputs, outputs)))
+            lo, hi = data_span(series, list(roles_needed(inputs, outputs)))
             t, u, y = align_window(series, lo, hi, data.dt, inputs, outputs)
         except ResampleError:
             continue  # a gap: this recording cannot be scored as one piece
@@ -533,7 +534,7 @@ class _Recording:
 
     def solve(self, u_ini, y_ini, r):
         sol = self.inner.solve(u_ini, y_ini, r)
-        if getattr(sol, "status", "") in ("solved", "solved_inaccurate"):
+        if getattr(sol, "status", "") in GOOD_STATUSES:
             self.norms["sigma"].append(float(np.sum(np.abs(sol.sigma))))
             self.norms["g"].append(float(np.sum(np.abs(sol.g))))
         return sol
