@@ -167,6 +167,7 @@ def describe_reference(reference) -> dict | None:
 
 # --- building --------------------------------------------------------------------------------
 def roles_needed(inputs, outputs) -> dict[str, list[str]]:
+    """The bag series (roles) the channels are read from, with the channel names of each."""
     need: dict[str, list[str]] = {}
     for kind, names in (("input", inputs), ("output", outputs)):
         for name in names:
