@@ -156,3 +156,39 @@ def test_no_shortcut_when_sigma_zero_may_be_infeasible():
     assert ctrl._dense_hard is None
     sol = ctrl.solve(u_ini, y_ini, r)
     assert sol.info["route"] == "soft"
+
+
+def test_shortcut_starts_from_the_last_accepted_rows_and_stays_exact():
+    """The free sigma rows of an accepted variant are the next call's start (saves rounds on
+    a closed loop); the answer on a different instance is still the exact optimum."""
+    data, u_ini, y_ini, r = _lti_instance(0, T=120)
+    ctrl = DeePC(data, _config(lambda_y=0.5, lambda_g=0.5))
+    first = ctrl.solve(u_ini, y_ini, r)
+    assert first.info["route"] == "sigma_partial" and ctrl._penalty_J.size > 0
+    y2, r2 = y_ini * 1.01, r + 0.05
+    sol = ctrl.solve(u_ini, y2, r2)
+    assert sol.status == "solved" and sol.info["route"] == "sigma_partial"
+    ref_cost, *_ = solve_reference_of(ctrl, u_ini, y2, r2)
+    assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
+    ctrl.reset()
+    assert ctrl._penalty_J.size == 0
+
+
+def test_after_the_shortcut_gave_up_the_soft_problem_is_solved_directly(monkeypatch):
+    """When the shortcut ends in the soft problem anyway, the next PENALTY_RETRY calls skip it
+    (its rounds only cost time there); then it is tried again. Answers stay exact."""
+    import deepc_ros.core.deepc as dm
+
+    monkeypatch.setattr(dm, "PENALTY_ROUNDS", 1)  # one round cannot free the rows it needs
+    data, u_ini, y_ini, r = _lti_instance(0, T=120)
+    ctrl = DeePC(data, _config(lambda_y=0.5, lambda_g=0.5))
+    sol = ctrl.solve(u_ini, y_ini, r)
+    assert sol.info["route"] == "soft" and ctrl._penalty_skip == dm.PENALTY_RETRY
+    for k in range(dm.PENALTY_RETRY):
+        sol = ctrl.solve(u_ini, y_ini, r)
+        assert sol.info["route"] == "soft" and sol.info["shortcut"] == "skipped"
+        assert ctrl._penalty_skip == dm.PENALTY_RETRY - 1 - k
+    ref_cost, *_ = solve_reference_of(ctrl, u_ini, y_ini, r)
+    assert sol.status == "solved" and abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
+    sol = ctrl.solve(u_ini, y_ini, r)  # tried again (and gives up again)
+    assert sol.info["shortcut"] == "tried" and ctrl._penalty_skip == dm.PENALTY_RETRY

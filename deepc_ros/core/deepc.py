@@ -19,6 +19,8 @@ Two solvers, both exact (``DeePCConfig.solver``):
   the optimum of (6.3) itself. With the thesis's lambda_y = 1e5 this is most steps, and the
   variant has no 1e5-weighted slack rows, so it is faster and certifies where the soft
   problem often stalls at a relative gap of 1e-4; otherwise the soft problem is solved.
+  In a closed loop the next call starts from the last accepted set of freed sigma rows, and
+  after the shortcut gave up it is skipped for PENALTY_RETRY calls (ill-conditioned data).
 * ``'osqp'``: the straightforward sparse formulation (variables g, u, y, sigma and epigraph
   variables t_g >= |g|, t_s >= |sigma|, s_k >= |du_k|_inf, e_k >= |a_k|_inf with the a-rows
   scaled by dt^2), built once; each call updates only q, l, u and warm-starts from the
@@ -52,6 +54,10 @@ PENALTY_RANK_TOL = 1e-10
 #: and how many of its variants (one CondensedQP per set of free sigma rows) are kept.
 PENALTY_ROUNDS = 3
 PENALTY_VARIANT_CACHE = 16
+#: After the shortcut gave no answer (the soft problem had to be solved), this many calls go
+#: to the soft problem directly: on ill-conditioned data (4-DOF, Yp of numerical rank 11/20)
+#: the shortcut's extra rounds cost 2.3x the time for the same result (median 107 vs 47 ms).
+PENALTY_RETRY = 20
 
 _OSQP_STATUS = {
     osqp.SolverStatus.OSQP_SOLVED: "solved",
@@ -238,11 +244,18 @@ class DeePC:
         # the problem itself: sigma rows all soft, all hard (lambda_y = inf) or absent (0)
         self._dense = self._condensed(rows if hard else none, rows if soft else none)
         self._penalty_variants = None  # {soft rows J: variant}, when the shortcut applies
+        self._reset_penalty()
         if soft:
             E = np.vstack([d.Up, d.Yp])
             sv = np.linalg.svd(E, compute_uv=False)
             if E.shape[0] <= E.shape[1] and sv[-1] > PENALTY_RANK_TOL * sv[0]:
                 self._penalty_variants = {}
+
+    def _reset_penalty(self):
+        # warm start of the shortcut: the free sigma rows of the last accepted variant (any
+        # start is exact: acceptance is checked the same way), and calls left to skip it
+        self._penalty_J = np.zeros(0, int)
+        self._penalty_skip = 0
 
     def _variant(self, J: np.ndarray) -> dict:
         """The variant with sigma_j free (cost lambda_y |sigma_j|) for j in J, zero elsewhere."""
@@ -358,8 +371,9 @@ class DeePC:
     def _solve_penalty_shortcut(self, u_ini, y_ini, r, deadline):
         """Exact penalty, as an active set on the sigma rows: (QPResult, vectors, variant, route).
 
-        Solve with sigma_j = 0 on all rows; while a multiplier of a row Yp_j g = y_j exceeds
-        lambda_y, free those sigma_j (cost lambda_y |sigma_j|) and solve again. A variant
+        Solve with sigma_j = 0 on all rows but those freed in the last accepted variant; while
+        a multiplier of a row Yp_j g = y_j exceeds lambda_y, free those sigma_j (cost
+        lambda_y |sigma_j|) and solve again. A variant
         whose remaining multipliers are all within lambda_y satisfies the optimality
         conditions of (6.3) itself (to the accuracy of its status: a 'solved_inaccurate'
         variant gives a 'solved_inaccurate' answer, as the soft problem would, only sooner).
@@ -367,7 +381,7 @@ class DeePC:
         'time_limit' result when the deadline passed.
         """
         cfg = self.config
-        J = np.zeros(0, int)
+        J = self._penalty_J
         for _ in range(PENALTY_ROUNDS):
             var = self._variant(J)
             v = self._dense_vectors(u_ini, y_ini, r, var)
@@ -379,19 +393,26 @@ class DeePC:
                 break
             over = np.abs(nu) > cfg.lambda_y
             if not over.any():
+                self._penalty_J = J
                 return res, v, var, "sigma_zero" if J.size == 0 else "sigma_partial"
             if res.status != "solved":
                 break  # multipliers of an inaccurate point do not say which rows to free
             J = np.union1d(J, var["eq_rows"][over])
+        self._penalty_J = np.zeros(0, int)
+        self._penalty_skip = PENALTY_RETRY
         return None, None, None, "soft"
 
     def _solve_dense(self, u_ini, y_ini, r) -> DeePCSolution:
         cfg, n, m, p, t = self.config, self.config.n, self.m, self.p, self.config.t_ini
         t0 = time.perf_counter()
         deadline = None if cfg.time_limit is None else t0 + cfg.time_limit
-        res, var, route = None, self._dense, "soft"
-        if self._penalty_variants is not None:
+        res, var, route, shortcut = None, self._dense, "soft", "none"
+        if self._penalty_variants is not None and self._penalty_skip > 0:
+            self._penalty_skip -= 1
+            shortcut = "skipped"
+        elif self._penalty_variants is not None:
             res, v, var, route = self._solve_penalty_shortcut(u_ini, y_ini, r, deadline)
+            shortcut = "tried"
         if res is None:
             var = self._dense
             v = self._dense_vectors(u_ini, y_ini, r)
@@ -404,6 +425,7 @@ class DeePC:
             "gap": res.gap,
             "infeasibility": qp.infeasibility(g, v),
             "route": route,
+            "shortcut": shortcut,  # 'tried', 'skipped' (PENALTY_RETRY) or 'none' (n/a)
             **res.info,
         }
         if res.status == "failed" or not np.all(np.isfinite(g)):
@@ -606,6 +628,7 @@ class DeePC:
     def reset(self):
         """Forget the previous solution (e.g. after a pause): the next solve starts cold."""
         self._prev = None
+        self._reset_penalty()
 
     # --- the objective -------------------------------------------------------------------
     def cost_of(self, u_ini, y_ini, r, g, u, y, sigma=None) -> float:
