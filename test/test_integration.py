@@ -67,6 +67,32 @@ def test_demo_rejects_bad_settings_with_one_line(tmp_path, capsys, args, word):
     assert code == 1 and len(err) == 1 and word in err[0]
 
 
+def test_demo_rejects_an_unknown_solver_with_one_line(tmp_path, capsys):
+    with pytest.raises(SystemExit) as exc:
+        demo.main(["--solver", "cvxpy", "--out", str(tmp_path / "o")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert exc.value.code == 2 and len(err) == 1 and "--solver" in err[0]
+
+
+def test_the_pipeline_replaces_the_nodes_solver_only_when_not_asked_for_one():
+    """No 'solver' setting: OSQP at SOLVER_EPS (fits the deadline); 'dense': the controller's
+    own exact solver stays (deepc_demo --solver dense); 'osqp': OSQP at SOLVER_EPS."""
+    from deepc_ros.core.hankel import HankelData
+    from deepc_ros.tools import pipeline as pl
+
+    rng = np.random.default_rng(0)
+    data = HankelData.from_trajectories(
+        rng.standard_normal((120, 2)), rng.standard_normal((120, 2)), 4, 6, dt=0.05
+    )
+    settings = dict(t_ini=4, n=6, dt=0.05, Q=1.0, R=1.0, lambda_g=1.0, lambda_y=1e5,
+                    lambda_u=0.0, lambda_a=0.0, u_min=-1.0, u_max=1.0, y_min=None,
+                    y_max=None, time_limit=0.045)  # fmt: skip
+    assert pl.default_solver_factory({"solver": "dense"}) is None
+    for controller in ({}, {"solver": "osqp"}):
+        made = pl.default_solver_factory(controller)(data, settings)
+        assert made.config.solver == "osqp" and made.config.eps_abs == pl.SOLVER_EPS
+
+
 def test_demo_refuses_to_overwrite_a_foreign_directory(tmp_path, capsys):
     (tmp_path / "keep.txt").write_text("mine")
     assert demo.main(["--out", str(tmp_path)]) == 1

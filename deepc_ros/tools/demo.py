@@ -2,6 +2,7 @@
 
     deepc_demo [--dof {2,4}] [--center X Z] [--radius R] [--period S] [--duration S]
                [--noise ETA] [--seed N] [--out DIR] [--collect-duration S] [--compare]
+               [--time-limit S] [--solver {osqp,dense}]
 
 excitation + collection -> DIR/collect/ -> DIR/hankel.npz -> closed-loop DeePC on the circle
 -> DIR/closed_loop/ (joint_states, shovel_position, imu, joint_velocity_commands,
@@ -22,8 +23,10 @@ from pathlib import Path
 
 import numpy as np
 
+from deepc_ros.core.deepc import SOLVERS
 from deepc_ros.core.metrics import CRITICAL_BAND
 from deepc_ros.sim.m545 import RECOMMENDED_CIRCLE
+from deepc_ros.tools.pipeline import SOLVER
 
 PROG = "deepc_demo"
 BUDGET = 0.05  # s, one control period
@@ -70,6 +73,14 @@ def make_parser() -> argparse.ArgumentParser:
         default=0.045,
         help="solver deadline per tick [s] (of the 50 ms period); in lockstep a larger value "
         "makes the run independent of the machine's load",
+    )
+    p.add_argument(
+        "--solver",
+        choices=SOLVERS,
+        default=SOLVER,
+        help="DeePC QP method: osqp (straightforward form at eps 1e-4, fits the 45 ms "
+        "deadline) or dense (exact; 40-60 ms average on the demo's data, so with "
+        "--time-limit 2 in lockstep; README, robustness table)",
     )
     return p  # fmt: skip
 
@@ -210,7 +221,7 @@ def main(argv=None) -> int:
         noise=args.noise,
         seed=args.seed,
         collect_duration=args.collect_duration,
-        controller={"time_limit": args.time_limit},
+        controller={"time_limit": args.time_limit, "solver": args.solver},
     )
     out = Path(args.out)
     progress = _progress_factory(True)

@@ -447,8 +447,8 @@ def closed_loop(
         nodes.append(ctrl)
         if ctrl.trigger_configure() != TransitionCallbackReturn.SUCCESS:
             raise PipelineError(f"deepc_controller: {ctrl.last_error or 'configure failed'}")
-        if solver_factory is None and SOLVER != "dense":
-            solver_factory = deepc_factory()
+        if solver_factory is None:
+            solver_factory = default_solver_factory(cp)
         if solver_factory is not None:
             ctrl.solver = solver_factory(ctrl.data, ctrl.settings)
         ctrl.solver = _Recording(ctrl.solver)
@@ -552,6 +552,16 @@ class _Recording:
         return getattr(self.inner, name)
 
 
+def default_solver_factory(controller: dict):
+    """The factory closed_loop uses for DeePC: None keeps the controller's own solver.
+
+    An explicit controller setting 'solver' wins; without one the pipeline's SOLVER (OSQP at
+    SOLVER_EPS) replaces the node's default (the exact dense solver, too slow for 45 ms here).
+    """
+    solver = str(controller.get("solver", SOLVER))
+    return None if solver == "dense" else deepc_factory(solver)
+
+
 def deepc_factory(solver: str = SOLVER):
     """solver_factory building the controller's own DeePC with QP method `solver`."""
     from deepc_ros.core.deepc import DeePC, DeePCConfig
@@ -633,6 +643,7 @@ __all__ = [
     "check_reachable",
     "closed_loop",
     "collect",
+    "default_solver_factory",
     "replace",
     "run_scenario",
     "validate",
