@@ -30,6 +30,7 @@ from deepc_ros.core.resample import (
     interpolate,
     parse_window,
     sample_channels,
+    smooth_zero_phase,
 )
 from deepc_ros.tools import build_hankel as bh
 
@@ -329,6 +330,38 @@ def test_build_4dof_and_joint_outputs_via_python_api(bags, tmp_path):
     assert whole["start"] < 0.05 and whole["stop"] > 29.9 and whole["samples"] >= 597
 
 
+def test_zero_phase_smoothing_denoises_without_delay_and_not_across_gaps():
+    """The (5.9)-style noise on a slow sine is cut by more than 3x, the sine is not shifted in
+    time (a causal filter would lag it), and a gap splits the recording into pieces that
+    are filtered on their own (a step across the gap is not smeared)."""
+    rng = np.random.default_rng(0)
+    t = np.arange(0.0, 60.0, DT)
+    clean = 5.5 + 0.5 * np.sin(2 * np.pi * t / 20.0)
+    noisy = clean + 0.11 * np.sign(rng.standard_normal(t.size))
+    out = smooth_zero_phase(t, noisy[:, None], 0.7)[:, 0]
+    assert np.sqrt(np.mean((out - clean) ** 2)) < np.sqrt(np.mean((noisy - clean) ** 2)) / 3
+    # zero phase: away from the recording's ends (3 s) the clean sine passes unchanged; a
+    # causal 0.7 Hz filter of the same order lags it by ~6 samples, a 0.05 m error here
+    passed = smooth_zero_phase(t, clean[:, None], 0.7)[:, 0]
+    assert np.abs(passed - clean)[60:-60].max() < 1e-3
+    tg = np.r_[np.arange(0.0, 10.0, DT), np.arange(20.0, 30.0, DT)]
+    step = np.r_[np.zeros(200), np.ones(200)]
+    sm = smooth_zero_phase(tg, step[:, None], 0.7)[:, 0]
+    np.testing.assert_allclose(sm, step, atol=1e-9)
+    with pytest.raises(ResampleError, match="Nyquist"):
+        smooth_zero_phase(t, noisy[:, None], 15.0)
+
+
+def test_smooth_outputs_changes_the_outputs_only_and_is_recorded(bags):
+    raw = bh.build_artifact([bags["good"]], None, windows=["2:12"])
+    sm = bh.build_artifact([bags["good"]], None, windows=["2:12"], smooth_outputs_hz=1.0)
+    np.testing.assert_array_equal(sm.Up, raw.Up)
+    np.testing.assert_array_equal(sm.Uf, raw.Uf)
+    assert not np.array_equal(sm.Yp, raw.Yp)
+    assert np.abs(sm.Yp - raw.Yp).max() < 0.05  # a smooth noise-free arm barely changes
+    assert sm.meta["smooth_outputs_hz"] == 1.0 and raw.meta["smooth_outputs_hz"] is None
+
+
 def test_windows_across_bags_and_whole_bags(bags, tmp_path):
     good, far = bags["good"], bags["far"]
     per_bag = bh.build_artifact([good, far], None, windows=["0@2:12", "1@5:15"])
@@ -424,6 +457,7 @@ def test_constant_input_is_not_pe_unless_allowed(bags, tmp_path, capsys):
             ["either --window"],
         ),
         ("half_circle", ["--ref-center", "4", "-1"], ["--ref-radius"]),
+        ("smooth_above_nyquist", ["--smooth-outputs", "15"], ["--smooth-outputs", "Nyquist"]),
     ],
 )
 def test_bad_input_gives_one_line(case, extra, needles, bags, tmp_path, capsys):
@@ -437,6 +471,7 @@ def test_bad_input_gives_one_line(case, extra, needles, bags, tmp_path, capsys):
         "auto_no_ref": bags["good"],
         "both_window_modes": bags["good"],
         "half_circle": bags["good"],
+        "smooth_above_nyquist": bags["good"],
     }.get(case)
     if case == "garbage":
         bag = tmp_path / "garbage"

@@ -34,7 +34,9 @@ C_PREC_FRESH, E_MAX_FRESH = C_PREC_2DOF, E_MAX_2DOF
 #: occasional time-out on a loaded machine.
 C_PREC_4DOF = 0.12
 MISMATCH_BOUND = 0.15
-NOISE_BOUND = 0.2  # eta = 0.02 misses the 0.05 m target so far (measured 0.14 m)
+#: eta = 0.02 misses the 0.05 m target so far (measured 0.114 m with the outputs smoothed at
+#: 0.7 Hz before the Hankel matrix, 0.14 m before)
+NOISE_BOUND = 0.15
 #: A generous solver deadline: in lockstep the loop waits for the solve, so the closed loop
 #: depends little on the machine's load (the 50 ms budget is measured by the demo).
 DETERMINISTIC = {"time_limit": 0.4}  # below the sim's 0.5 s lockstep timeout

@@ -272,3 +272,40 @@ class AlignedWindow:
             "stop": float(self.stop),
             "samples": self.samples,
         }
+
+
+def smooth_zero_phase(t, values, cutoff_hz: float, order: int = 2) -> np.ndarray:
+    """Zero-phase Butterworth low-pass (forward-backward) of samples `values` (k, c) at `t`.
+
+    Denoises recorded outputs before they enter a Hankel matrix without shifting them in time
+    against the inputs (a causal filter would). Each gap-free run of samples (steps at most
+    three times the median step) is filtered on its own, padded by mirroring its samples (not
+    by point reflection, which would carry the noise of the end sample into the first
+    seconds); within about 2 / cutoff_hz seconds of a run's ends the result is less exact.
+    Runs too short for the padding are kept as they are. Raises ResampleError when the
+    cutoff is not below the Nyquist frequency of the sampling.
+    """
+    from scipy.signal import butter, filtfilt
+
+    t = np.asarray(t, dtype=float)
+    v = np.asarray(values, dtype=float)
+    out = v.copy()
+    if t.size < 2:
+        return out
+    steps = np.diff(t)
+    step = float(np.median(steps))
+    if not (math.isfinite(cutoff_hz) and cutoff_hz > 0):
+        raise ResampleError(f"smoothing cutoff must be > 0 Hz, got {cutoff_hz}")
+    wn = 2.0 * cutoff_hz * step  # of the Nyquist frequency
+    if not wn < 1.0:
+        raise ResampleError(
+            f"smoothing cutoff {cutoff_hz:g} Hz is not below the Nyquist frequency "
+            f"{0.5 / step:g} Hz of the recording"
+        )
+    b, a = butter(order, wn)
+    pad = 3 * max(len(a), len(b))
+    cuts = np.flatnonzero(steps > 3.0 * step) + 1
+    for lo, hi in zip(np.r_[0, cuts], np.r_[cuts, t.size], strict=True):
+        if hi - lo > pad:
+            out[lo:hi] = filtfilt(b, a, v[lo:hi], axis=0, padtype="even")
+    return out

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import math
 import sys
 from collections.abc import Mapping, Sequence
@@ -49,6 +50,7 @@ from deepc_ros.core.resample import (
     interpolate,
     parse_window,
     sample_channels,
+    smooth_zero_phase,
 )
 
 #: Defaults (documented in --help): 1 s of past and of horizon at 20 Hz, longer than the valve
@@ -174,6 +176,29 @@ def roles_needed(inputs, outputs) -> dict[str, list[str]]:
             role, _ = channel_source(name, kind)
             need.setdefault(role, []).append(name)
     return need
+
+
+def _smooth_outputs(series, source, need, cutoff_hz):
+    """A copy of one bag's series with its output channels smoothed (smooth_zero_phase)."""
+    out = dict(series)
+    for role, channels in need.items():
+        if role == COMMANDS:
+            continue
+        s = series[role]
+        t = np.asarray(s.t, dtype=float)
+        values = np.array(s.values, dtype=float)
+        order = np.argsort(t, kind="stable")
+        for name in channels:
+            if name not in s.names:
+                continue  # reported by the sampling with the channels the topic has
+            col = list(s.names).index(name)
+            rows = order[np.isfinite(values[order, col])]
+            try:
+                values[rows, col] = smooth_zero_phase(t[rows], values[rows, col], cutoff_hz)
+            except ResampleError as exc:
+                raise BuildError(f"{source}: --smooth-outputs: {exc}") from None
+        out[role] = dataclasses.replace(s, values=values)
+    return out
 
 
 def _check_topics(series, source, need, topics):
@@ -343,10 +368,14 @@ def build_from_series(
     report_dir: str | Path | None = None,
     topics: Mapping[str, str] | None = None,
     progress: bool = False,
+    smooth_outputs_hz: float | None = None,
 ) -> HankelData:
     """Hankel data from already-read series (one mapping role -> Series per bag).
 
     Same as :func:`build_artifact` without the bag reading; BuildError on unusable input.
+    `smooth_outputs_hz`: zero-phase low-pass of the recorded output channels before any
+    window is taken (core.resample.smooth_zero_phase; None: the data as recorded). It changes
+    the data, which the artifact's meta records; meant for noisy sensors (README, noise).
     """
     inputs, outputs = tuple(inputs), tuple(outputs)
     topics = {**DEFAULT_TOPICS, **(topics or {})}
@@ -371,6 +400,11 @@ def build_from_series(
         raise BuildError(f"--auto-windows must be >= 1, got {auto_windows}")
     for series, source in zip(series_list, sources, strict=True):
         _check_topics(series, source, need, topics)
+    if smooth_outputs_hz is not None:
+        series_list = [
+            _smooth_outputs(series, source, need, smooth_outputs_hz)
+            for series, source in zip(series_list, sources, strict=True)
+        ]
     L = int(t_ini) + int(n)
     ref = fit.reference_samples(reference, dt, L) if reference is not None else None
     roles = list(need)
@@ -427,6 +461,7 @@ def build_from_series(
         "sources": [str(s) for s in sources],
         "windows": [w.describe() for w in aligned],
         "window_selection": selection,
+        "smooth_outputs_hz": None if smooth_outputs_hz is None else float(smooth_outputs_hz),
         "topics": {role: topics[role] for role in roles},
         "pe": {
             "order": pe.order,
@@ -491,7 +526,8 @@ def build_artifact(
 
     Keyword arguments as :func:`build_from_series`: windows (``"START:STOP"`` strings or
     Window), auto_windows, t_ini, n, dt, inputs, outputs, reference (CircleReference,
-    TimedPath or None), coverage_radius, cutoff_hz, hr_y, allow_not_pe, report_dir.
+    TimedPath or None), coverage_radius, cutoff_hz, hr_y, allow_not_pe, report_dir,
+    smooth_outputs_hz.
     Raises BuildError (a ValueError) with a one-line message on bad input.
     """
     bags = [str(b) for b in bags]
@@ -576,6 +612,14 @@ def make_parser() -> argparse.ArgumentParser:
         "(0-based position in the BAG list); START or STOP may be empty (data start/end); "
         "repeat for several windows (one mosaic Hankel). Bag start = its first message. "
         "Default: all of every bag",
+    )
+    p.add_argument(
+        "--smooth-outputs",
+        type=_positive_float,
+        metavar="HZ",
+        help="zero-phase low-pass (Butterworth, 2nd order) of the recorded outputs at this "
+        "cutoff before windowing: for noisy sensors; changes the data (recorded in the "
+        "artifact). 0.7 Hz kept noisy 30 s runs bounded where raw data drift (README)",
     )
     p.add_argument(
         "--auto-windows",
@@ -738,6 +782,7 @@ def main(argv=None) -> int:
             cutoff_hz=args.cutoff,
             hr_y=args.hr_y,
             allow_not_pe=args.allow_not_pe,
+            smooth_outputs_hz=args.smooth_outputs,
             report_dir=args.report,
         )
     except (BuildError, ArtifactError, ValueError, OSError) as exc:

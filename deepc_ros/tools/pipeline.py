@@ -60,6 +60,10 @@ CONTROLLER_DEFAULTS = {2: dict(_DEEPC_DEFAULTS), 4: dict(_DEEPC_DEFAULTS)}
 #: regularisation and a softer sigma (thesis §5.2.3). Measured at eta = 0.02 (2-DOF, R 0.5 m):
 #: c_prec about 0.14 m with these, 0.37 m with the noise-free defaults (T_ini = 10).
 NOISY_DEFAULTS = {"t_ini": 20, "lambda_g": 30.0, "lambda_y": 100.0}
+#: With noise the recorded outputs are smoothed before the Hankel matrix is built
+#: (build_hankel --smooth-outputs, zero-phase, Hz). Measured at eta = 0.02, 30 s, 45 ms
+#: deadline, four circles: c_prec 0.87/0.52/1.49/1.14 m (drift) raw, 0.12/0.21/0.16/0.11 m.
+NOISY_SMOOTH_OUTPUTS_HZ = 0.7
 #: Hankel windows build_hankel picks by fitness (a mosaic Hankel matrix of that many pieces,
 #: same hr_y). Neither count is right for all data: noise-free, two pieces tracked four
 #: circles (R 0.4-0.8 m, T 15-30 s) with c_prec 0.02-0.03 m where one window reached up to
@@ -258,6 +262,8 @@ def build(sc: Scenario, bags, out: str | Path, report_dir: str | Path | None = N
         outputs=tuple(sc.outputs),
         reference=sc.reference(),
     )
+    if sc.noise > 0:
+        common["smooth_outputs_hz"] = NOISY_SMOOTH_OUTPUTS_HZ
     choices = sc.windows()
     try:
         series = read_bags(bags)
