@@ -223,9 +223,9 @@ class ControlLoop:
                     f"{self.cfg.max_tracking_error:g} m: stopped until re-activated"
                 )
                 self.counts["tracking_error_stops"] = 1
+                self.reset()  # once: the history is void, nothing refills it while tripped
         if not self._tripped:
             return None
-        self.reset()
         return TickResult(self.zero, "stopped", ERROR, self._tripped + " -> zero command")
 
     def _decide(self, t, y, y_time, r) -> TickResult:

@@ -287,6 +287,8 @@ def smooth_zero_phase(t, values, cutoff_hz: float, order: int = 2) -> np.ndarray
     """
     from scipy.signal import butter, filtfilt
 
+    if not (math.isfinite(cutoff_hz) and cutoff_hz > 0):
+        raise ResampleError(f"smoothing cutoff must be > 0 Hz, got {cutoff_hz}")
     t = np.asarray(t, dtype=float)
     v = np.asarray(values, dtype=float)
     out = v.copy()
@@ -294,8 +296,6 @@ def smooth_zero_phase(t, values, cutoff_hz: float, order: int = 2) -> np.ndarray
         return out
     steps = np.diff(t)
     step = float(np.median(steps))
-    if not (math.isfinite(cutoff_hz) and cutoff_hz > 0):
-        raise ResampleError(f"smoothing cutoff must be > 0 Hz, got {cutoff_hz}")
     wn = 2.0 * cutoff_hz * step  # of the Nyquist frequency
     if not wn < 1.0:
         raise ResampleError(

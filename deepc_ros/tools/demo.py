@@ -26,7 +26,7 @@ import numpy as np
 from deepc_ros.core.deepc import SOLVERS
 from deepc_ros.core.metrics import CRITICAL_BAND
 from deepc_ros.sim.m545 import RECOMMENDED_CIRCLE
-from deepc_ros.tools.pipeline import SOLVER
+from deepc_ros.tools.pipeline import SOLVER, PipelineError, Scenario, run_scenario, validate
 
 PROG = "deepc_demo"
 BUDGET = 0.05  # s, one control period
@@ -210,8 +210,6 @@ def main(argv=None) -> int:
     """Entry point: run the chain, write DIR, print the table; 1 with one line on failure."""
     args = make_parser().parse_args(argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    from deepc_ros.tools.pipeline import PipelineError, Scenario, run_scenario, validate
-
     sc = Scenario(
         dof=args.dof,
         center=tuple(args.center),

@@ -117,6 +117,10 @@ class Scenario:
             return NOISY_AUTO_WINDOWS if self.noise > 0 else AUTO_WINDOWS
         return None if self.auto_windows is None else (int(self.auto_windows),)
 
+    def smooth_outputs_hz(self) -> float | None:
+        """build_hankel --smooth-outputs for this scenario (None: the data as recorded)."""
+        return NOISY_SMOOTH_OUTPUTS_HZ if self.noise > 0 else None
+
     def controller_params(self) -> dict:
         """The deepc_controller parameters of this scenario (noise-dependent defaults)."""
         base = dict(CONTROLLER_DEFAULTS[self.dof])
@@ -261,9 +265,8 @@ def build(sc: Scenario, bags, out: str | Path, report_dir: str | Path | None = N
         inputs=ACTIVE_JOINTS[sc.dof],
         outputs=tuple(sc.outputs),
         reference=sc.reference(),
+        smooth_outputs_hz=sc.smooth_outputs_hz(),
     )
-    if sc.noise > 0:
-        common["smooth_outputs_hz"] = NOISY_SMOOTH_OUTPUTS_HZ
     choices = sc.windows()
     try:
         series = read_bags(bags)
