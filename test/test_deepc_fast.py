@@ -115,6 +115,57 @@ def test_osqp_formulation_stays_selectable_and_agrees():
     assert abs(osqp.cost - dense.cost) <= 1e-3 * dense.cost
 
 
+def test_osqp_refinement_continues_a_loose_solve_to_the_tight_tolerance():
+    """refine_eps: a solve that met the loose eps goes on from its iterate; the kept point is
+    closer to the exact optimum than the loose one, and the loose settings are restored."""
+    data, u_ini, y_ini, r = _lti_instance(3)
+    exact = DeePC(data, _config()).solve(u_ini, y_ini, r)
+    kw = dict(solver="osqp", eps_abs=1e-2, eps_rel=1e-2, polish=False)
+    loose = DeePC(data, _config(**kw)).solve(u_ini, y_ini, r)
+    ctrl = DeePC(data, _config(**kw, refine_eps=1e-6))
+    refined = ctrl.solve(u_ini, y_ini, r)
+    assert loose.status == refined.status == "solved"
+    assert refined.info["refine"] == "solved" and refined.info["refined"]
+    assert refined.iterations > loose.iterations
+    gap = lambda s: abs(s.cost - exact.cost) / exact.cost  # noqa: E731
+    assert gap(refined) < 1e-3 < gap(loose), (gap(refined), gap(loose))
+    assert ctrl._solver.settings.eps_abs == ctrl._solver.settings.eps_rel == 1e-2
+
+
+def test_osqp_refinement_that_misses_keeps_the_first_stage_point(monkeypatch):
+    """A second stage that runs out of time (or fails) never replaces the first stage's point."""
+    data, u_ini, y_ini, r = _lti_instance(3)
+    kw = dict(solver="osqp", eps_abs=1e-2, eps_rel=1e-2, polish=False)
+    first = DeePC(data, _config(**kw)).solve(u_ini, y_ini, r)
+    ctrl = DeePC(data, _config(**kw, refine_eps=1e-6, time_limit=5.0))
+    run = ctrl._osqp_run
+    calls = []
+
+    def second_stage_times_out():
+        out = run()
+        calls.append(ctrl._solver.settings.eps_abs)
+        if len(calls) == 2:
+            out = {**out, "status": "time_limit", "x": np.full_like(out["x"], np.nan)}
+        return out
+
+    monkeypatch.setattr(ctrl, "_osqp_run", second_stage_times_out)
+    sol = ctrl.solve(u_ini, y_ini, r)
+    assert calls == [1e-2, 1e-6]  # the second stage ran at refine_eps
+    assert sol.info["refine"] == "time_limit" and not sol.info["refined"]
+    assert sol.status == "solved" and np.array_equal(sol.u, first.u)
+    assert ctrl._solver.settings.time_limit == 5.0 and ctrl._solver.settings.eps_abs == 1e-2
+
+
+@pytest.mark.parametrize(
+    "kw, word",
+    [(dict(refine_eps=-1e-6), "refine_eps"), (dict(eps_abs=1e-4, refine_eps=1e-4), "refine_eps"),
+     (dict(eps_rel=float("nan")), "eps_rel")],
+)  # fmt: skip
+def test_bad_osqp_tolerances_are_rejected_by_name(kw, word):
+    with pytest.raises(ValueError, match=word):
+        DeePCConfig(**kw)
+
+
 def test_unknown_solver_is_rejected_by_name():
     with pytest.raises(ValueError, match="solver must be one of dense, osqp"):
         DeePCConfig(solver="cvxpy")

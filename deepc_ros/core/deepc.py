@@ -24,8 +24,10 @@ Two solvers, both exact (``DeePCConfig.solver``):
 * ``'osqp'``: the straightforward sparse formulation (variables g, u, y, sigma and epigraph
   variables t_g >= |g|, t_s >= |sigma|, s_k >= |du_k|_inf, e_k >= |a_k|_inf with the a-rows
   scaled by dt^2), built once; each call updates only q, l, u and warm-starts from the
-  previous solution shifted by one step. Kept as the reference point of
-  ``benchmarks/bench_solver.py``: it needs thousands of ADMM iterations at the M545 sizes.
+  previous solution shifted by one step. The reference point of ``benchmarks/bench_solver.py``
+  (it needs thousands of ADMM iterations to reach 1e-6 at the M545 sizes), and, with a loose
+  eps and ``refine_eps`` (an anytime second stage to a tight tolerance in the time left), what
+  the pipeline runs inside the 45 ms deadline on 2-core machines.
 """
 
 from __future__ import annotations
@@ -41,6 +43,9 @@ import scipy.sparse as sp
 from deepc_ros.core.hankel import HankelData
 from deepc_ros.core.qp_dense import CondensedQP, QPResult, QPVectors
 
+#: Seconds of the time budget a refinement leaves unused: copying its result out, restoring
+#: the settings and building the solution happen after OSQP's own time check.
+REFINE_RESERVE = 0.002
 STATUSES = ("solved", "solved_inaccurate", "time_limit", "infeasible", "failed")
 #: The statuses whose plan may be used: a (possibly inaccurate) optimum.
 GOOD_STATUSES = ("solved", "solved_inaccurate")
@@ -78,8 +83,13 @@ class DeePCConfig:
     time_limit: seconds the solver may spend per call (None: no deadline); when reached the
     call returns status 'time_limit' with the best (finite) iterate so far.
     solver: 'dense' (default) or 'osqp' (see the module docstring). max_iter, eps_abs,
-    eps_rel, polish and warm_start configure OSQP only; the dense solver has fixed
+    eps_rel, polish, warm_start and refine_eps configure OSQP only; the dense solver has fixed
     tolerances (qp_dense.CERT_TOL, qp_dense.IPM_TOL) and is deterministic.
+    refine_eps: 0 (off) or a tolerance below eps_abs and eps_rel: a call that solved to
+    eps_abs/eps_rel (and was not polished) continues from its iterate to refine_eps while the
+    time budget lasts, and keeps the refined point only if it meets that tolerance (or 10x it
+    when that is still at least as tight as the first stage). An anytime solve: never less
+    accurate than the first stage, more accurate when the budget allows.
     """
 
     t_ini: int = 25
@@ -99,6 +109,7 @@ class DeePCConfig:
     max_iter: int = 200000
     eps_abs: float = 1e-6
     eps_rel: float = 1e-6
+    refine_eps: float = 0.0
     polish: bool = True
     warm_start: bool = True
     verbose: bool = False
@@ -124,6 +135,16 @@ class DeePCConfig:
             raise ValueError(f"time_limit must be > 0 seconds or None, got {self.time_limit}")
         if int(self.max_iter) < 1:
             raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
+        for name in ("eps_abs", "eps_rel"):
+            v = float(getattr(self, name))
+            if not (math.isfinite(v) and v >= 0):
+                raise ValueError(f"{name} must be finite and >= 0, got {v}")
+        self.refine_eps = float(self.refine_eps)
+        if self.refine_eps != 0 and not (0 < self.refine_eps < min(self.eps_abs, self.eps_rel)):
+            raise ValueError(
+                f"refine_eps must be 0 (off) or in (0, min(eps_abs, eps_rel)), "
+                f"got {self.refine_eps}"
+            )
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
 
@@ -653,6 +674,58 @@ class DeePC:
         return cost
 
     # --- solve ---------------------------------------------------------------------------
+    def _osqp_run(self) -> dict:
+        """One OSQP solve from its current iterate, copied out (the next solve reuses it)."""
+        res = self._solver.solve(raise_error=False)
+        return {
+            "status": _OSQP_STATUS.get(res.info.status_val, "failed"),
+            "x": np.array(res.x, dtype=float),
+            "y": np.array(res.y, dtype=float),
+            "iterations": int(res.info.iter),
+            "osqp_status": res.info.status,
+            "prim_res": float(res.info.prim_res),
+            "dual_res": float(res.info.dual_res),
+            "rho": float(res.info.rho_estimate),
+            "polished": int(res.info.status_polish) == 1,
+        }
+
+    def _refine(self, first: dict, t0: float) -> dict:
+        """Continue a solve that met eps_abs/eps_rel to refine_eps in the time left.
+
+        The second stage starts from the first one's iterate (OSQP keeps it). Its point is
+        kept when 'solved', or 'solved_inaccurate' (10 x refine_eps) if that is still at least
+        as tight as the first stage's tolerance (so it is 'solved' to eps_abs/eps_rel too);
+        otherwise the first stage's point stands.
+        info["refine"] is the second stage's status, info["refined"] whether it was kept.
+        """
+        cfg = self.config
+        left = None
+        if cfg.time_limit is not None:
+            left = cfg.time_limit - REFINE_RESERVE - (time.perf_counter() - t0)
+        if left is not None and left < 1e-3:
+            return {**first, "refine": "no_time", "refined": False}
+        settings = {"eps_abs": cfg.refine_eps, "eps_rel": cfg.refine_eps}
+        if left is not None:
+            settings["time_limit"] = left
+        self._solver.update_settings(**settings)
+        try:
+            second = self._osqp_run()
+        finally:
+            restore = {"eps_abs": cfg.eps_abs, "eps_rel": cfg.eps_rel}
+            if left is not None:
+                restore["time_limit"] = float(cfg.time_limit)
+            self._solver.update_settings(**restore)
+        tight_enough = 10.0 * cfg.refine_eps <= min(cfg.eps_abs, cfg.eps_rel)
+        keep = second["status"] == "solved" or (
+            second["status"] == "solved_inaccurate" and tight_enough
+        )
+        keep = keep and bool(np.all(np.isfinite(second["x"])))
+        out = dict(second if keep else first)
+        if keep:
+            out["status"] = "solved"
+        out["iterations"] = first["iterations"] + second["iterations"]
+        return {**out, "refine": second["status"], "refined": keep}
+
     def solve(self, u_ini, y_ini, r) -> DeePCSolution:
         """Solve (6.3) for the past u_ini (t_ini, m), y_ini (t_ini, p) and reference r (n, p)."""
         u_ini, y_ini, r = self._check_inputs(u_ini, y_ini, r)
@@ -663,17 +736,13 @@ class DeePC:
         self._solver.update(q=q, l=l, u=u)
         if self.config.warm_start and self._prev is not None:
             self._solver.warm_start(x=self._shifted(self._prev[0]), y=self._prev[1])
-        res = self._solver.solve(raise_error=False)
+        run = self._osqp_run()
+        if self.config.refine_eps and run["status"] == "solved" and not run["polished"]:
+            run = self._refine(run, t0)
         solve_time = time.perf_counter() - t0
-        status = _OSQP_STATUS.get(res.info.status_val, "failed")
-        x = np.asarray(res.x, dtype=float)
-        info = {
-            "osqp_status": res.info.status,
-            "prim_res": float(res.info.prim_res),
-            "dual_res": float(res.info.dual_res),
-            "rho": float(res.info.rho_estimate),
-            "polished": int(res.info.status_polish) == 1,
-        }
+        status, x, iters = run.pop("status"), run.pop("x"), run.pop("iterations")
+        y_dual = run.pop("y")
+        info = run
         n, m, p, t = self.config.n, self.m, self.p, self.config.t_ini
         if x.shape != (self._nx,) or not np.all(np.isfinite(x)) or status == "infeasible":
             self._prev = None
@@ -686,10 +755,10 @@ class DeePC:
                 cost=math.inf,
                 status="infeasible" if status == "infeasible" else "failed",
                 solve_time=solve_time,
-                iterations=int(res.info.iter),
+                iterations=iters,
                 info=info,
             )
-        self._prev = (x.copy(), np.asarray(res.y, dtype=float).copy())
+        self._prev = (x.copy(), y_dual.copy())
         g = x[self._sl["g"]]
         uu = np.clip(x[self._sl["u"]].reshape(n, m), self.u_min, self.u_max)
         yy = x[self._sl["y"]].reshape(n, p)
@@ -705,6 +774,6 @@ class DeePC:
             cost=self.cost_of(u_ini, y_ini, r, g, uu, yy, sigma),
             status=status,
             solve_time=solve_time,
-            iterations=int(res.info.iter),
+            iterations=iters,
             info=info,
         )
