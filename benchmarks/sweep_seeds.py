@@ -91,9 +91,8 @@ def main(argv=None) -> int:
             flush=True,
         )
         if args.exact:
-            exact = replace(sc, controller={"time_limit": EXACT_BUDGET})
-            dense = pl.deepc_factory("dense")
-            res = pl.closed_loop(exact, out / "hankel.npz", solver_factory=dense)
+            exact = replace(sc, controller={"time_limit": EXACT_BUDGET, "solver": "dense"})
+            res = pl.closed_loop(exact, out / "hankel.npz")
             print(_row(f"{seed}: dense exact, {EXACT_BUDGET:g} s", res.metrics), flush=True)
         print(f"<!-- seed {seed}: {time.time() - t0:.0f} s wall -->", file=sys.stderr)
     return 0

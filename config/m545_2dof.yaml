@@ -39,7 +39,9 @@ deepc_controller:
     time_limit: 0.04   # solver budget per tick [s] (of the 50 ms period); 0.0 = no deadline
     # Solver (other DeePCConfig fields keep their package defaults unless set): dense = the
     # exact interior-point + certified active-set solver (default, what the tests use);
-    # osqp = the sparse ADMM formulation, e.g. with eps_abs: 1.0e-4, eps_rel: 1.0e-4.
+    # osqp = the sparse ADMM formulation; what deepc_demo runs inside 45 ms on 2-core machines:
+    # solver: osqp, eps_abs: 1.0e-4, eps_rel: 1.0e-4, refine_eps: 1.0e-5 (a solve that met
+    # 1e-4 continues towards 1e-5 in the time left; 0.0 = off).
     # solver: dense
 
     # --- safety ---

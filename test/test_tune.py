@@ -40,6 +40,10 @@ def test_best_yaml_is_loaded_by_the_controller_params_file(tmp_path):
             assert node.get_parameter("t_ini").value == 15
             assert node.get_parameter("lambda_y").value == math.inf
             assert node.get_parameter("hankel_file").value == str(art.resolve())
+            # the QP method and tolerance the tuning measured with, not the node's defaults
+            cfg = node.solver.config
+            want = ("osqp", params["eps_abs"], params["refine_eps"])
+            assert (cfg.solver, cfg.eps_abs, cfg.refine_eps) == want, cfg
         finally:
             node.destroy_node()
     finally:

@@ -78,9 +78,9 @@ def make_parser() -> argparse.ArgumentParser:
         "--solver",
         choices=SOLVERS,
         default=SOLVER,
-        help="DeePC QP method: osqp (straightforward form at eps 1e-4, fits the 45 ms "
-        "deadline) or dense (exact; 40-60 ms average on the demo's data, so with "
-        "--time-limit 2 in lockstep; README, robustness table)",
+        help="DeePC QP method: osqp (straightforward form at eps 1e-4, refined towards 1e-5 "
+        "in the time left; fits the 45 ms deadline) or dense (exact; 40-60 ms average on the "
+        "demo's data, so with --time-limit 2 in lockstep; README, robustness table)",
     )
     return p  # fmt: skip
 

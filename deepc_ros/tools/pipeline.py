@@ -53,8 +53,21 @@ _DEEPC_DEFAULTS = {
     "u_min": [-0.4],
     "u_max": [0.4],
 }
-#: Per DOF (the same values so far; 4-DOF tuning is open, see README).
-CONTROLLER_DEFAULTS = {2: dict(_DEEPC_DEFAULTS), 4: dict(_DEEPC_DEFAULTS)}
+#: DeePC QP method and OSQP tolerances (deepc_controller parameters solver, eps_abs, eps_rel,
+#: refine_eps). On these shared 2-core machines the warm-started OSQP form is the one that
+#: stays inside the 45 ms deadline (the node's default, the exact dense solver, averages
+#: 40-60 ms on this data). At eps 1e-4 OSQP's points are far from optimal here (replayed 2-DOF
+#: closed-loop instances: summed cost 2.3x that of eps 1e-5), so a solve that met 1e-4
+#: continues to 1e-5 in the time left (DeePCConfig.refine_eps, anytime: never less accurate
+#: than the first stage). 2-DOF, 40 s, default circle, collection seeds 0-3, c_prec [m]:
+#: 0.013/0.015/0.048/0.024 with 0 fallbacks, against 0.021/0.088-0.45/0.051/0.060 at plain 1e-4
+#: (plain 1e-5: similar, but more time-outs, and R 0.8 m / 15 s misses e_max with 0.27 m).
+#: 4-DOF: no difference within the run-to-run spread (0.19-0.32 m either way; its first
+#: stage often times out); a looser first stage (3e-4) is worse (0.16-0.76 m).
+SOLVER = "osqp"
+SOLVER_SETTINGS = {"solver": SOLVER, "eps_abs": 1e-4, "eps_rel": 1e-4, "refine_eps": 1e-5}
+#: Per DOF (the same weights so far; 4-DOF tuning is open, see README).
+CONTROLLER_DEFAULTS = {dof: {**_DEEPC_DEFAULTS, **SOLVER_SETTINGS} for dof in (2, 4)}
 #: Changes when the scenario has measurement noise (eta > 0): a longer past horizon that
 #: averages the noise (the thesis needed T_ini >= 25 on the real machine), more
 #: regularisation and a softer sigma (thesis §5.2.3). Measured at eta = 0.02 (2-DOF, R 0.5 m):
@@ -73,11 +86,6 @@ NOISY_SMOOTH_OUTPUTS_HZ = 0.7
 #: five cases measured. With noise one window (no setting met the target, see README).
 AUTO_WINDOWS = (1, 2)
 NOISY_AUTO_WINDOWS = (1,)
-#: DeePC QP method (DeePCConfig.solver) and tolerance used by the pipeline, handed to the
-#: controller as a DeePC built with this one (`deepc_factory`); on these shared 2-core
-#: machines the warm-started OSQP form at 1e-4 is the one that stays inside the 50 ms budget.
-SOLVER = "osqp"
-SOLVER_EPS = 1.0e-4
 #: Margin [rad] the circle keeps inside the boom and dipper ranges (the controller needs room).
 REACH_MARGIN = 0.05
 
@@ -456,8 +464,6 @@ def closed_loop(
         nodes.append(ctrl)
         if ctrl.trigger_configure() != TransitionCallbackReturn.SUCCESS:
             raise PipelineError(f"deepc_controller: {ctrl.last_error or 'configure failed'}")
-        if solver_factory is None:
-            solver_factory = default_solver_factory(cp)
         if solver_factory is not None:
             ctrl.solver = solver_factory(ctrl.data, ctrl.settings)
         ctrl.solver = _Recording(ctrl.solver)
@@ -561,29 +567,6 @@ class _Recording:
         return getattr(self.inner, name)
 
 
-def default_solver_factory(controller: dict):
-    """The factory closed_loop uses for DeePC: None keeps the controller's own solver.
-
-    An explicit controller setting 'solver' wins; without one the pipeline's SOLVER (OSQP at
-    SOLVER_EPS) replaces the node's default (the exact dense solver, too slow for 45 ms here).
-    """
-    solver = str(controller.get("solver", SOLVER))
-    return None if solver == "dense" else deepc_factory(solver)
-
-
-def deepc_factory(solver: str = SOLVER):
-    """solver_factory building the controller's own DeePC with QP method `solver`."""
-    from deepc_ros.core.deepc import DeePC, DeePCConfig
-    from deepc_ros.nodes.deepc_controller import DEEPC_FIELDS
-
-    def make(data, settings):
-        cfg = {k: settings[k] for k in DEEPC_FIELDS}
-        cfg.update(solver=solver, eps_abs=SOLVER_EPS, eps_rel=SOLVER_EPS)
-        return DeePC(data, DeePCConfig(**cfg))
-
-    return make
-
-
 def run_metrics(res: RunResult, controller_metrics: dict) -> dict:
     """metrics.json content: c_prec/e_max on the true point, solver and safety figures."""
     ok = np.all(np.isfinite(res.ref), axis=1)
@@ -652,7 +635,6 @@ __all__ = [
     "check_reachable",
     "closed_loop",
     "collect",
-    "default_solver_factory",
     "replace",
     "run_scenario",
     "validate",

@@ -35,9 +35,10 @@ import yaml
 
 PROG = "deepc_tune"
 BUDGET = 0.05  # s, one control period
-#: Parameters written to best.yaml (deepc_controller names).
+#: Parameters written to best.yaml (deepc_controller names), the QP method and tolerance
+#: included: the controller on the machine then solves as the tuning measured.
 CONTROLLER_KEYS = ("t_ini", "n", "Q", "R", "lambda_g", "lambda_y", "lambda_u", "lambda_a",
-                   "u_min", "u_max")  # fmt: skip
+                   "u_min", "u_max", "solver", "eps_abs", "eps_rel", "refine_eps")  # fmt: skip
 
 
 class _Parser(argparse.ArgumentParser):
@@ -175,6 +176,8 @@ def write_best(out: Path, params: dict, artifact: str | None, metrics: dict) -> 
         v = params[k]
         if k in ("t_ini", "n"):
             ros[k] = int(v)
+        elif isinstance(v, str):
+            ros[k] = v
         elif isinstance(v, (list, tuple, np.ndarray)):
             ros[k] = [float(x) for x in v]
         else:
