@@ -153,7 +153,8 @@ def test_osqp_refinement_that_misses_keeps_the_first_stage_point(monkeypatch):
     assert calls == [1e-2, 1e-6]  # the second stage ran at refine_eps
     assert sol.info["refine"] == "time_limit" and not sol.info["refined"]
     assert sol.status == "solved" and np.array_equal(sol.u, first.u)
-    assert ctrl._solver.settings.time_limit == 5.0 and ctrl._solver.settings.eps_abs == 1e-2
+    assert ctrl._solver.settings.eps_abs == 1e-2
+    assert sol.solve_time <= 5.0
 
 
 @pytest.mark.parametrize(

@@ -43,9 +43,9 @@ import scipy.sparse as sp
 from deepc_ros.core.hankel import HankelData
 from deepc_ros.core.qp_dense import CondensedQP, QPResult, QPVectors
 
-#: Seconds of the time budget a refinement leaves unused: copying its result out, restoring
-#: the settings and building the solution happen after OSQP's own time check.
-REFINE_RESERVE = 0.002
+#: Seconds of an OSQP call's time budget left unused by the solver itself: polishing, copying
+#: the result out and building the solution happen after OSQP's own time check.
+DEADLINE_RESERVE = 0.002
 STATUSES = ("solved", "solved_inaccurate", "time_limit", "infeasible", "failed")
 #: The statuses whose plan may be used: a (possibly inaccurate) optimum.
 GOOD_STATUSES = ("solved", "solved_inaccurate")
@@ -689,6 +689,12 @@ class DeePC:
             "polished": int(res.info.status_polish) == 1,
         }
 
+    def _time_left(self, t0: float) -> float | None:
+        """Seconds of this call's budget OSQP may still use (None: no deadline)."""
+        if self.config.time_limit is None:
+            return None
+        return self.config.time_limit - DEADLINE_RESERVE - (time.perf_counter() - t0)
+
     def _refine(self, first: dict, t0: float) -> dict:
         """Continue a solve that met eps_abs/eps_rel to refine_eps in the time left.
 
@@ -699,9 +705,7 @@ class DeePC:
         info["refine"] is the second stage's status, info["refined"] whether it was kept.
         """
         cfg = self.config
-        left = None
-        if cfg.time_limit is not None:
-            left = cfg.time_limit - REFINE_RESERVE - (time.perf_counter() - t0)
+        left = self._time_left(t0)
         if left is not None and left < 1e-3:
             return {**first, "refine": "no_time", "refined": False}
         settings = {"eps_abs": cfg.refine_eps, "eps_rel": cfg.refine_eps}
@@ -711,10 +715,7 @@ class DeePC:
         try:
             second = self._osqp_run()
         finally:
-            restore = {"eps_abs": cfg.eps_abs, "eps_rel": cfg.eps_rel}
-            if left is not None:
-                restore["time_limit"] = float(cfg.time_limit)
-            self._solver.update_settings(**restore)
+            self._solver.update_settings(eps_abs=cfg.eps_abs, eps_rel=cfg.eps_rel)
         tight_enough = 10.0 * cfg.refine_eps <= min(cfg.eps_abs, cfg.eps_rel)
         keep = second["status"] == "solved" or (
             second["status"] == "solved_inaccurate" and tight_enough
@@ -736,6 +737,9 @@ class DeePC:
         self._solver.update(q=q, l=l, u=u)
         if self.config.warm_start and self._prev is not None:
             self._solver.warm_start(x=self._shifted(self._prev[0]), y=self._prev[1])
+        left = self._time_left(t0)  # the update and warm start count against the deadline
+        if left is not None:
+            self._solver.update_settings(time_limit=max(left, 1e-4))
         run = self._osqp_run()
         if self.config.refine_eps and run["status"] == "solved" and not run["polished"]:
             run = self._refine(run, t0)
