@@ -6,7 +6,7 @@ loaded cores). Bounds (measured values in the README / the lead's report):
 * 2-DOF, circle R = 0.5 m, T = 20 s about (5.5, 0.5) m: c_prec <= 0.05 m, e_max <= 0.15 m
   (the targets), from the sample bag and from a fresh collection; with measurement noise
   eta = 0.02 (c_prec on the true shovel point) only <= NOISE_BOUND;
-* 4-DOF, same circle: c_prec <= C_PREC_4DOF (target 0.10 m; measured 0.080 m);
+* 4-DOF, same circle: c_prec <= C_PREC_4DOF (the target; measured 0.023 m);
 * the baselines run through the same node (their ranking is reported, not asserted);
 * lambda_u = lambda_a = 10 put less energy into the 1-2 Hz chassis band than 0 (Fig. 6.2);
 * shovel-angle mismatch (data at 0 deg, tracking at 45 deg, Fig. 6.5): still tracks, within
@@ -28,13 +28,13 @@ ROOT = Path(__file__).resolve().parents[1]
 BAG_2DOF = ROOT / "bags" / "m545_2dof"
 BAG_4DOF = ROOT / "bags" / "m545_4dof"
 C_PREC_2DOF, E_MAX_2DOF = 0.05, 0.15  # the targets, met on the sample bag's data
-#: Fresh 60 s collection: the targets (measured 0.021 m / 0.057 m in 40 s of tracking).
+#: Fresh 60 s collection: the targets (measured 0.013 m / 0.056 m in 40 s of tracking).
 C_PREC_FRESH, E_MAX_FRESH = C_PREC_2DOF, E_MAX_2DOF
-#: 4-DOF: target 0.10 m, measured 0.080 m on the sample bag; a little room for the solver's
-#: occasional time-out on a loaded machine.
-C_PREC_4DOF = 0.12
-MISMATCH_BOUND = 0.15
-#: eta = 0.02 misses the 0.05 m target so far (measured 0.114 m with the outputs smoothed at
+#: 4-DOF: the target, measured 0.023 m / 0.072 m on the sample bag at the tests' deadline.
+C_PREC_4DOF = 0.10
+#: Shovel-angle mismatch: the 2-DOF target (measured 0.020 m at 45 deg, 0.018 m at 0 deg).
+MISMATCH_BOUND = C_PREC_2DOF
+#: eta = 0.02 misses the 0.05 m target so far (measured 0.121 m with the outputs smoothed at
 #: 0.7 Hz before the Hankel matrix, 0.14 m before)
 NOISE_BOUND = 0.15
 #: A generous solver deadline: in lockstep the loop waits for the solve, so the closed loop
