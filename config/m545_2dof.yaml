@@ -41,7 +41,7 @@ deepc_controller:
     # exact interior-point + certified active-set solver (default, what the tests use);
     # osqp = the sparse ADMM formulation; what deepc_demo runs inside 45 ms on 2-core machines:
     # solver: osqp, eps_abs: 1.0e-4, eps_rel: 1.0e-4, refine_eps: 1.0e-5 (a solve that met
-    # 1e-4 continues towards 1e-5 in the time left; 0.0 = off).
+    # 1e-4 continues towards 1e-5 in the time left, so it uses most of time_limit; 0.0 = off).
     # solver: dense
 
     # --- safety ---
