@@ -3,7 +3,8 @@
 A small kinematic arm (velocity-controlled joints with a first-order lag, forward kinematics
 to the shovel point x, z) provides the data and the plant. For each size the dense solver
 runs a closed loop tracking a circle (warm start from step to step); every instance is
-recorded and replayed, side by side, by the straightforward OSQP formulation
+recorded and replayed, side by side, by the pipeline's OSQP setting (eps 1e-4 refined to
+1e-5 inside a 45 ms deadline, ``SOLVER_SETTINGS``), by the straightforward OSQP formulation
 (``solver="osqp"``) and by the thesis's toolchain, CVXPY with Parameters + OSQP. A
 high-accuracy Clarabel solve of a subset of the instances gives the cost gaps.
 
@@ -25,8 +26,10 @@ import numpy as np
 
 from deepc_ros.core.deepc import DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
+from deepc_ros.tools.pipeline import SOLVER_SETTINGS
 
 DT = 0.05
+PIPELINE_DEADLINE = 0.045  # s, the demo's solver deadline (of the 50 ms period)
 LINKS = (2.85, 1.5, 0.53)  # boom, dipper (+ telescope stroke), shovel [m] (DESIGN.md s. 7)
 
 
@@ -272,6 +275,9 @@ def run_size(key, args):
         data, config_for(sz, solver="osqp", eps_abs=1e-5, eps_rel=1e-5, max_iter=4000)
     )
     osqp_recs = replay(osqp_ctrl, inst[:nb])
+    # what the pipeline runs inside the 45 ms deadline, on every instance (warm-started chain)
+    pipe_ctrl = DeePC(data, config_for(sz, **SOLVER_SETTINGS, time_limit=PIPELINE_DEADLINE))
+    pipe_recs = replay(pipe_ctrl, inst)
     cfg = ctrl.config
     base = CvxpyBaseline(data, cfg, ctrl.Q, ctrl.R, ctrl.u_min, ctrl.u_max)
     base_recs = []
@@ -317,6 +323,7 @@ def run_size(key, args):
         f"{gd} |"
     )
     for name, rr in (
+        ("OSQP 1e-4 refined to 1e-5 in 45 ms (pipeline)", pipe_recs),
         ("OSQP straightforward (eps 1e-5)", osqp_recs),
         ("CVXPY + OSQP (Parameters)", base_recs),
     ):
