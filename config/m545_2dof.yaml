@@ -2,8 +2,11 @@
 # Use: deepc_controller --ros-args --params-file config/m545_2dof.yaml -p hankel_file:=FILE.npz
 # Doubles keep a decimal point (rclpy refuses 1 for a double parameter); .inf is infinity.
 # t_ini, n, dt, joints (= artifact inputs) and outputs must match the Hankel artifact, or
-# configure fails naming the field. Values below are the ones the closed-loop test tracks a
-# 0.5 m circle with on the simulator (c_prec < 0.10 m, test/test_deepc_controller.py).
+# configure fails naming the field. The DeePC and solver values below are the pipeline's
+# (deepc_ros/tools/pipeline.py, CONTROLLER_DEFAULTS[2], checked by test_deepc_controller.py):
+# on the simulator, 45 ms deadline, 2-core machine, they track circles of R 0.4-0.8 m with
+# c_prec 0.011-0.048 m (README, measured results). Build the artifact with the same t_ini/n
+# (build_hankel --t-ini 10 --n 20).
 deepc_controller:
   ros__parameters:
     # Configure and activate at start-up (unattended runs); false: drive the lifecycle.
@@ -23,26 +26,30 @@ deepc_controller:
     pairing: same
 
     # --- DeePC (thesis eq. 6.3; DeePCConfig fields of the same name) ---
-    t_ini: 20          # past horizon [periods]; the thesis needed >= 25 on the real machine
+    t_ini: 10          # past horizon [periods] (the delay rule says 20-25; README for why 10)
     n: 20              # prediction horizon [periods]
     dt: 0.05           # control period [s] (20 Hz)
     Q: [1000.0]        # output weight, one value (times I) or one per output
     R: [1.0]           # input weight, one value or one per joint
-    lambda_g: 30.0     # ||g||_1 regularization (thesis sweet spot ~1000 with real noise)
+    lambda_g: 1.0      # ||g||_1 regularization (thesis sweet spot ~1000 with real noise)
     lambda_y: 100000.0 # ||sigma||_1 slack on y_ini (.inf = hard constraint)
     lambda_u: 10.0     # input slew rate ||du_k||_inf (6.1): smoother commands
-    lambda_a: 10.0     # output acceleration ||a_k||_inf (6.2): less 1-2 Hz chassis motion
-    u_min: [-0.5]      # joint velocity limits [rad/s]; one value or one per joint
-    u_max: [0.5]
+    lambda_a: 1.0      # output acceleration ||a_k||_inf (6.2): less 1-2 Hz chassis motion
+    u_min: [-0.4]      # joint velocity limits [rad/s]; one value or one per joint
+    u_max: [0.4]
     # y_min: [4.5, -0.5]   # optional output bounds [m], one value or one per output
     # y_max: [6.5, 1.5]
-    time_limit: 0.04   # solver budget per tick [s] (of the 50 ms period); 0.0 = no deadline
-    # Solver (other DeePCConfig fields keep their package defaults unless set): dense = the
-    # exact interior-point + certified active-set solver (default, what the tests use);
-    # osqp = the sparse ADMM formulation; what deepc_demo runs inside 45 ms on 2-core machines:
-    # solver: osqp, eps_abs: 1.0e-4, eps_rel: 1.0e-4, refine_eps: 1.0e-5 (a solve that met
-    # 1e-4 continues towards 1e-5 in the time left, so it uses most of time_limit; 0.0 = off).
-    # solver: dense
+    time_limit: 0.045  # solver budget per tick [s] (of the 50 ms period); 0.0 = no deadline
+    # Solver (other DeePCConfig fields keep their package defaults unless set). osqp = the
+    # sparse ADMM formulation: solves to eps 1e-4, then refines towards refine_eps in the time
+    # left (so it uses most of time_limit; 0.0 = off). dense = the exact interior-point +
+    # certified active-set solver (the node's default; 40-60 ms on this data, so it times out
+    # on 2-core machines: with this file's earlier weights, T_ini 20, lambda_g 30, lambda_a 10,
+    # at 40 ms the sample bag gave c_prec 0.56 m dense, 0.33 m osqp).
+    solver: osqp
+    eps_abs: 1.0e-4
+    eps_rel: 1.0e-4
+    refine_eps: 1.0e-5
 
     # --- safety ---
     stale_timeout: 0.1     # inputs older than this [s] (2 periods) -> zero command, ERROR

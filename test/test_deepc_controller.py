@@ -24,13 +24,14 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import rclpy
+import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, PoseStamped
 from nav_msgs.msg import Path
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import TransitionCallbackReturn
-from rclpy.parameter import Parameter, parameter_dict_from_yaml_file
+from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
@@ -632,12 +633,41 @@ CONFIG = pathlib.Path(__file__).resolve().parents[1] / "config"
 
 
 def _yaml_params(name: str) -> list:
-    msgs = parameter_dict_from_yaml_file(str(CONFIG / name), target_nodes=["deepc_controller"])
-    return [Parameter.from_parameter_msg(m) for m in msgs.values()]
+    """The file's deepc_controller parameters (nested keys joined by '.') as rclpy Parameters.
+
+    Not rclpy's parameter_dict_from_yaml_file: it re-parses str(value), which turns a double
+    such as 1e-05 into a string (rcl's own --params-file parser reads it as a double).
+    """
+    doc = yaml.safe_load((CONFIG / name).read_text())["deepc_controller"]["ros__parameters"]
+
+    def flat(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from flat(v, f"{prefix}{k}.")
+            else:
+                yield f"{prefix}{k}", v
+
+    return [Parameter(k, value=v) for k, v in flat(doc)]
+
+
+def test_2dof_config_file_carries_the_pipelines_measured_settings():
+    """config/m545_2dof.yaml = pipeline.CONTROLLER_DEFAULTS[2] (what the README measures)."""
+    from deepc_ros.tools.pipeline import CONTROLLER_DEFAULTS
+
+    values = {p.name: p.value for p in _yaml_params("m545_2dof.yaml")}
+    for key, want in CONTROLLER_DEFAULTS[2].items():
+        got = list(values[key]) if isinstance(want, list) else values[key]
+        assert got == want, key
+    assert values["time_limit"] == 0.045
 
 
 @pytest.mark.ros
-def test_config_files_declare_known_parameters_and_validate(ctx, artifact, tmp_path):
+def test_config_files_declare_known_parameters_and_validate(ctx, tmp_path):
+    values = {p.name: p.value for p in _yaml_params("m545_2dof.yaml")}
+    u, y = collect(T_DATA)
+    artifact = HankelData.from_trajectories(
+        u, y, values["t_ini"], values["n"], dt=DT, input_names=JOINTS, output_names=OUTPUTS
+    ).save(tmp_path / "h.npz")
     two = DeePCController(
         context=ctx,
         parameter_overrides=[*_yaml_params("m545_2dof.yaml"),
