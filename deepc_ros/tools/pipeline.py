@@ -86,6 +86,10 @@ NOISY_SMOOTH_OUTPUTS_HZ = 0.7
 #: five cases measured. With noise one window (no setting met the target, see README).
 AUTO_WINDOWS = (1, 2)
 NOISY_AUTO_WINDOWS = (1,)
+#: Radius of the excitation's data ring, per DOF, in circle radii (record_excitation --cover).
+#: 4-DOF: 1.6, as in the 4-DOF sample bag (0.8 m about a 0.5 m circle). 40 s, 45 ms deadline,
+#: collection seeds 0/1/2: c_prec 0.131/0.092/0.270 m, against 0.249/0.193/0.318 m at 1.0.
+COVER_FACTOR = {2: 1.0, 4: 1.6}
 #: Margin [rad] the circle keeps inside the boom and dipper ranges (the controller needs room).
 REACH_MARGIN = 0.05
 
@@ -234,8 +238,8 @@ def collect(sc: Scenario, out_dir: str | Path, progress=None) -> Path:
     from deepc_ros.tools.record_excitation import record_excitation
 
     last = None
-    # the data ring reaches 1.2 radii; near the workspace edge shrink it until it fits
-    for shrink in (1.0, 0.85, 0.7, 0.5):
+    # the data ring reaches 1.2 cover radii; near the workspace edge shrink it until it fits
+    for shrink in (COVER_FACTOR[sc.dof] * f for f in (1.0, 0.85, 0.7, 0.5)):
         try:
             return record_excitation(
                 out_dir,
