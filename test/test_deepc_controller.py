@@ -24,7 +24,6 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import rclpy
-import yaml
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, PoseStamped
 from nav_msgs.msg import Path
@@ -43,6 +42,7 @@ from deepc_ros.nodes.common import stamp_from_seconds
 from deepc_ros.nodes.deepc_controller import DeePCController
 from deepc_ros.nodes.m545_sim import M545SimNode
 from deepc_ros.sim.m545 import M545Sim, inverse_kinematics_2dof
+from deepc_ros.tools.tune import load_params_file
 
 DT, T_INI, N, T_DATA = 0.05, 20, 20, 250
 JOINTS, OUTPUTS = ["boom", "dipper"], ["x", "z"]
@@ -638,7 +638,7 @@ def _yaml_params(name: str) -> list:
     Not rclpy's parameter_dict_from_yaml_file: it re-parses str(value), which turns a double
     such as 1e-05 into a string (rcl's own --params-file parser reads it as a double).
     """
-    doc = yaml.safe_load((CONFIG / name).read_text())["deepc_controller"]["ros__parameters"]
+    doc = load_params_file(CONFIG / name)
 
     def flat(d, prefix=""):
         for k, v in d.items():
