@@ -25,6 +25,8 @@ CASES = [
     dict(lambda_g=0.0, lambda_y=math.inf, lambda_u=0.5, lambda_a=0.0, ub=0.01, T=90),
     dict(lambda_g=1.0, lambda_y=0.0, lambda_u=0.0, lambda_a=5e-3, ub=0.3),
     dict(lambda_g=0.3, lambda_y=20.0, lambda_u=0.5, lambda_a=1e-3, ub=1.0, yb=(-0.5, 1.2)),
+    # the noise option: lambda_y ||sigma||_2^2 instead of the l1 slack
+    dict(lambda_g=0.5, lambda_y=30.0, lambda_u=1.0, lambda_a=1e-3, ub=0.3, sigma_norm="l2"),
 ]
 
 
@@ -50,6 +52,7 @@ def test_solution_matches_independent_clarabel_formulation(case, seed):
         u_max=c["ub"],
         y_min=None if yb is None else yb[0],
         y_max=None if yb is None else yb[1],
+        sigma_norm=c.get("sigma_norm", "l1"),
     )
     ctrl = DeePC(d, cfg)
     u_ini, y_ini = u[-4:], y[-4:]

@@ -244,3 +244,32 @@ def test_after_the_shortcut_gave_up_the_soft_problem_is_solved_directly(monkeypa
     assert sol.status == "solved" and abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
     sol = ctrl.solve(u_ini, y_ini, r)  # tried again (and gives up again)
     assert sol.info["shortcut"] == "tried" and ctrl._penalty_skip == dm.PENALTY_RETRY
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_squared_sigma_option_is_exact_with_both_solvers(seed):
+    """sigma_norm='l2' (lambda_y ||sigma||^2, the noise option): dense and OSQP reach the
+    oracle's optimum of that problem, and it is a different problem from the l1 one."""
+    data, u_ini, y_ini, r = _lti_instance(seed)
+    kw = dict(lambda_y=30.0, sigma_norm="l2")
+    dense = DeePC(data, _config(**kw))
+    ref_cost, ref_u, _, ref_g = solve_reference_of(dense, u_ini, y_ini, r)
+    a = dense.solve(u_ini, y_ini, r)
+    b = DeePC(data, _config(**kw, solver="osqp", eps_abs=1e-7, eps_rel=1e-7)).solve(
+        u_ini, y_ini, r
+    )
+    for sol in (a, b):
+        assert sol.ok, sol.status
+        assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
+        np.testing.assert_allclose(sol.u, ref_u, atol=2e-3)
+    assert a.info["route"] == "soft"  # no exact-penalty shortcut for a squared slack
+    # a least-squares slack: every row of the past carries some of the misfit
+    assert np.all(np.abs(a.sigma) > 1e-6)
+    l1 = DeePC(data, _config(lambda_y=30.0)).solve(u_ini, y_ini, r)
+    assert np.sum(np.abs(l1.sigma) > 1e-6) < a.sigma.size
+    assert abs(l1.cost - a.cost) > 1e-3 * a.cost
+
+
+def test_unknown_sigma_norm_is_rejected_by_name():
+    with pytest.raises(ValueError, match="sigma_norm must be one of l1, l2"):
+        DeePCConfig(sigma_norm="l3")

@@ -9,6 +9,11 @@ The problem (DESIGN.md section 4, the contract for ``DeePCSolution.cost``)::
          a_0 = (y_1 - 2 y_0 + y_ini[-1]) / dt^2,  a_k = (y_{k+1} - 2 y_k + y_{k-1}) / dt^2
          u_min <= u_k <= u_max,  y_min <= y_k <= y_max (when given)
 
+``sigma_norm='l2'`` replaces lambda_y ||sigma||_1 by lambda_y ||sigma||_2^2: a different
+problem (not the thesis's), offered as an explicit option for noisy outputs. The l1 slack
+is sparse, so most rows of y_ini are matched exactly and their noise enters the prediction;
+the squared slack spreads a least-squares fit over the whole past window (eta = 0.02, README).
+
 Two solvers, both exact (``DeePCConfig.solver``):
 
 * ``'dense'`` (default): u, y and sigma are eliminated, leaving a problem in g alone that
@@ -52,6 +57,8 @@ GOOD_STATUSES = ("solved", "solved_inaccurate")
 #: 'dense': the exact structure-exploiting solver of qp_dense (default); 'osqp': the
 #: straightforward sparse OSQP formulation (kept as the reference point of the benchmark).
 SOLVERS = ("dense", "osqp")
+#: Norms of the sigma penalty: 'l1' is (6.3); 'l2' (squared) is the noise option.
+SIGMA_NORMS = ("l1", "l2")
 #: [Up; Yp] counts as full row rank (sigma = 0 always feasible) above this relative
 #: singular value; below it the dense solver does not try the sigma = 0 variant first.
 PENALTY_RANK_TOL = 1e-10
@@ -85,6 +92,8 @@ class DeePCConfig:
     solver: 'dense' (default) or 'osqp' (see the module docstring). max_iter, eps_abs,
     eps_rel, polish, warm_start and refine_eps configure OSQP only; the dense solver has fixed
     tolerances (qp_dense.CERT_TOL, qp_dense.IPM_TOL) and is deterministic.
+    sigma_norm: 'l1' (default, thesis 6.3: lambda_y ||sigma||_1) or 'l2' (lambda_y
+    ||sigma||_2^2, a changed problem for noisy outputs, see the module docstring).
     refine_eps: 0 (off) or a tolerance below eps_abs and eps_rel: a call that solved to
     eps_abs/eps_rel (and was not polished) continues from its iterate to refine_eps while the
     time budget lasts, and keeps the refined point only if it meets that tolerance (or 10x it
@@ -114,6 +123,7 @@ class DeePCConfig:
     warm_start: bool = True
     verbose: bool = False
     solver: str = "dense"
+    sigma_norm: str = "l1"
 
     def __post_init__(self):
         if int(self.t_ini) != self.t_ini or self.t_ini < 1:
@@ -147,6 +157,10 @@ class DeePCConfig:
             )
         if self.solver not in SOLVERS:
             raise ValueError(f"solver must be one of {', '.join(SOLVERS)}, got {self.solver!r}")
+        if self.sigma_norm not in SIGMA_NORMS:
+            raise ValueError(
+                f"sigma_norm must be one of {', '.join(SIGMA_NORMS)}, got {self.sigma_norm!r}"
+            )
 
 
 @dataclass
@@ -269,7 +283,8 @@ class DeePC:
         if soft:
             E = np.vstack([d.Up, d.Yp])
             sv = np.linalg.svd(E, compute_uv=False)
-            if E.shape[0] <= E.shape[1] and sv[-1] > PENALTY_RANK_TOL * sv[0]:
+            l1 = cfg.sigma_norm == "l1"  # exact penalty theory needs the l1 norm
+            if l1 and E.shape[0] <= E.shape[1] and sv[-1] > PENALTY_RANK_TOL * sv[0]:
                 self._penalty_variants = {}
 
     def _reset_penalty(self):
@@ -317,7 +332,9 @@ class DeePC:
         A_rows, grp, lam = [], [], []
         ng = 0
         b_parts = []  # (kind, rows) to assemble the per-call offsets b
-        if ny:  # lambda_y |sigma_j|: one group per row
+        if ny and cfg.sigma_norm == "l2":  # lambda_y (w_j - y_j)^2: quadratic, q set per call
+            P[:ny, :ny] = 2.0 * cfg.lambda_y * np.eye(ny)
+        elif ny:  # lambda_y |sigma_j|: one group per row
             A_rows.append(np.eye(ny, rf))
             grp.append(ng + np.arange(ny))
             lam.append(np.full(ny, cfg.lambda_y))
@@ -371,6 +388,11 @@ class DeePC:
         ny = var["ny"]
         q = np.zeros(var["qp"].rf)
         q[ny + n * m :] = -2.0 * (r @ self.Q).reshape(-1)
+        const = float(np.einsum("ki,ij,kj->", r, self.Q, r))
+        if ny and self.config.sigma_norm == "l2":  # lambda_y ||Yp_J g - y_J||^2
+            y_soft = y_ini.reshape(-1)[var["soft_rows"]]
+            q[:ny] = -2.0 * self.config.lambda_y * y_soft
+            const += self.config.lambda_y * float(y_soft @ y_soft)
         b = []
         for kind, size in var["b_parts"]:
             part = np.zeros(size)
@@ -386,7 +408,7 @@ class DeePC:
             q=q,
             b=np.concatenate(b) if b else np.zeros(0),
             b0=np.concatenate(b0),
-            const=float(np.einsum("ki,ij,kj->", r, self.Q, r)),
+            const=const,
         )
 
     def _solve_penalty_shortcut(self, u_ini, y_ini, r, deadline):
@@ -487,7 +509,8 @@ class DeePC:
         cfg, d = self.config, self.data
         m, p, n, t, c = self.m, self.p, cfg.n, cfg.t_ini, d.columns
         use_sigma = cfg.lambda_y != math.inf
-        use_ts = use_sigma and cfg.lambda_y > 0
+        l2 = cfg.sigma_norm == "l2"
+        use_ts = use_sigma and cfg.lambda_y > 0 and not l2  # epigraph of ||sigma||_1
         use_tg = cfg.lambda_g > 0
         use_su = cfg.lambda_u > 0
         use_sa = cfg.lambda_a > 0 and n >= 2
@@ -566,6 +589,8 @@ class DeePC:
         P = sp.lil_matrix((nx, nx))
         P[self._sl["u"], self._sl["u"]] = sp.kron(sp.eye(n), 2.0 * self.R)
         P[self._sl["y"], self._sl["y"]] = sp.kron(sp.eye(n), 2.0 * self.Q)
+        if use_sigma and l2:
+            P[self._sl["sigma"], self._sl["sigma"]] = 2.0 * cfg.lambda_y * sp.eye(t * p)
         P = sp.csc_matrix(P)
         q0 = np.zeros(nx)
         q0[self._sl["tg"]] = cfg.lambda_g
@@ -670,7 +695,9 @@ class DeePC:
         if cfg.lambda_g > 0:
             cost += cfg.lambda_g * float(np.abs(g).sum())
         if cfg.lambda_y != math.inf and cfg.lambda_y > 0 and sigma is not None:
-            cost += cfg.lambda_y * float(np.abs(sigma).sum())
+            s = np.asarray(sigma, dtype=float)
+            norm = float(s.ravel() @ s.ravel()) if cfg.sigma_norm == "l2" else np.abs(s).sum()
+            cost += cfg.lambda_y * float(norm)
         return cost
 
     # --- solve ---------------------------------------------------------------------------
