@@ -34,9 +34,9 @@ C_PREC_FRESH, E_MAX_FRESH = C_PREC_2DOF, E_MAX_2DOF
 C_PREC_4DOF = 0.10
 #: Shovel-angle mismatch: the 2-DOF target (measured 0.020 m at 45 deg, 0.018 m at 0 deg).
 MISMATCH_BOUND = C_PREC_2DOF
-#: eta = 0.02 misses the 0.05 m target so far (measured 0.121 m with the outputs smoothed at
-#: 0.7 Hz before the Hankel matrix, 0.14 m before)
-NOISE_BOUND = 0.15
+#: eta = 0.02 misses the 0.05 m target so far: measured 0.074 m with the squared sigma
+#: penalty of the noisy defaults (0.121 m with the l1 slack; outputs smoothed at 0.7 Hz)
+NOISE_BOUND = 0.10
 #: A generous solver deadline: in lockstep the loop waits for the solve, so the closed loop
 #: depends little on the machine's load (the 50 ms budget is measured by the demo). The OSQP
 #: first stage (1e-4) rarely needs more; its refinement (refine_eps) uses the rest, so a
@@ -89,7 +89,10 @@ def test_the_pipeline_hands_its_solver_choice_to_the_node_as_parameters(tmp_path
         assert {k: p[k] for k in pl.SOLVER_SETTINGS} == pl.SOLVER_SETTINGS
         assert p["solver"] == "osqp" and 0 < p["refine_eps"] < p["eps_abs"]
     assert Scenario(controller={"solver": "dense"}).controller_params()["solver"] == "dense"
-    sc = Scenario(duration=0.5, lead_in=0.5)
+    # with noise the slack is squared (NOISY_DEFAULTS), noise-free it is the thesis's l1
+    assert Scenario(noise=0.02).controller_params()["sigma_norm"] == "l2"
+    assert p["sigma_norm"] == "l1"
+    sc = Scenario(duration=0.5, lead_in=0.5, controller={"sigma_norm": "l2"})
     build(sc, [_need(BAG_2DOF)], tmp_path / "h.npz")
     seen = {}
     orig = pl._Recording.__init__
@@ -101,8 +104,8 @@ def test_the_pipeline_hands_its_solver_choice_to_the_node_as_parameters(tmp_path
     monkeypatch.setattr(pl._Recording, "__init__", spy)
     closed_loop(sc, tmp_path / "h.npz")
     cfg, want = seen["config"], pl.SOLVER_SETTINGS
-    assert (cfg.solver, cfg.eps_abs, cfg.refine_eps) == (
-        "osqp", want["eps_abs"], want["refine_eps"]
+    assert (cfg.solver, cfg.eps_abs, cfg.refine_eps, cfg.sigma_norm) == (
+        "osqp", want["eps_abs"], want["refine_eps"], "l2"
     )  # fmt: skip
 
 

@@ -48,6 +48,7 @@ _DEEPC_DEFAULTS = {
     "R": [1.0],
     "lambda_g": 1.0,
     "lambda_y": 1.0e5,
+    "sigma_norm": "l1",
     "lambda_u": 10.0,
     "lambda_a": 1.0,
     "u_min": [-0.4],
@@ -70,9 +71,15 @@ SOLVER_SETTINGS = {"solver": SOLVER, "eps_abs": 1e-4, "eps_rel": 1e-4, "refine_e
 CONTROLLER_DEFAULTS = {dof: {**_DEEPC_DEFAULTS, **SOLVER_SETTINGS} for dof in (2, 4)}
 #: Changes when the scenario has measurement noise (eta > 0): a longer past horizon that
 #: averages the noise (the thesis needed T_ini >= 25 on the real machine), more
-#: regularisation and a softer sigma (thesis §5.2.3). Measured at eta = 0.02 (2-DOF, R 0.5 m):
-#: c_prec about 0.14 m with these, 0.37 m with the noise-free defaults (T_ini = 10).
-NOISY_DEFAULTS = {"t_ini": 20, "lambda_g": 30.0, "lambda_y": 100.0}
+#: regularisation (thesis §5.2.3) and a squared sigma penalty (sigma_norm 'l2', a changed
+#: problem: the l1 slack matches most past samples exactly and passes their noise on).
+#: Measured at eta = 0.02 (2-DOF, default circle, 30 s, 45 ms): the l1 slack (lambda_y 100)
+#: gives 0.119 m, and with noise-free measurements on the same data 0.063 m, noise-free
+#: data with noisy measurements 0.56 m: the online noise is the larger part. l2 with
+#: lambda_y 1e3/3e3/1e4/3e4/1e5: 0.080/0.073/0.066-0.070/0.072/0.136 m; T_ini 10/30 at 1e4:
+#: 0.29/0.069 m; lambda_g 3/100: 0.073/0.167 m. Over eight scenarios (README) l2 is better in
+#: five (seed 2: 1.12 -> 0.29 m), worse in two; both diverge in three of them.
+NOISY_DEFAULTS = {"t_ini": 20, "lambda_g": 30.0, "lambda_y": 1.0e4, "sigma_norm": "l2"}
 #: With noise the recorded outputs are smoothed before the Hankel matrix is built
 #: (build_hankel --smooth-outputs, zero-phase, Hz). Measured at eta = 0.02, 30 s, 45 ms
 #: deadline, four circles: c_prec 0.87/0.52/1.49/1.14 m (drift) raw, 0.12/0.21/0.16/0.11 m.
