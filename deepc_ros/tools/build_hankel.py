@@ -178,6 +178,16 @@ def roles_needed(inputs, outputs) -> dict[str, list[str]]:
     return need
 
 
+def smooth_output_series(series_list, sources, need, cutoff_hz):
+    """Copies of the bags' series with their output channels smoothed (`_smooth_outputs`);
+    `need` is `roles_needed(inputs, outputs)`. What --smooth-outputs builds from, in one place
+    (the pipeline scores held-out prediction on the same smoothed data)."""
+    return [
+        _smooth_outputs(series, source, need, cutoff_hz)
+        for series, source in zip(series_list, sources, strict=True)
+    ]
+
+
 def _smooth_outputs(series, source, need, cutoff_hz):
     """A copy of one bag's series with its output channels smoothed (smooth_zero_phase)."""
     out = dict(series)
@@ -401,10 +411,7 @@ def build_from_series(
     for series, source in zip(series_list, sources, strict=True):
         _check_topics(series, source, need, topics)
     if smooth_outputs_hz is not None:
-        series_list = [
-            _smooth_outputs(series, source, need, smooth_outputs_hz)
-            for series, source in zip(series_list, sources, strict=True)
-        ]
+        series_list = smooth_output_series(series_list, sources, need, smooth_outputs_hz)
     L = int(t_ini) + int(n)
     ref = fit.reference_samples(reference, dt, L) if reference is not None else None
     roles = list(need)

@@ -90,9 +90,11 @@ NOISY_SMOOTH_OUTPUTS_HZ = 0.7
 #: 1.3 m, but on the 2-DOF sample bag two pieces diverge (1.45 m) and one tracks (0.026 m).
 #: So both are built and the one whose held-out N-step prediction error is lower is kept
 #: (fitness.prediction_error on the rest of the recording): it picked the better one in all
-#: five cases measured. With noise one window (no setting met the target, see README).
+#: five cases measured. With noise the same choice, scored on the smoothed outputs the
+#: artifact is built from: over eight noisy scenarios (eta 0.02, 30 s, README) c_prec averages
+#: 0.20 m and none diverges, against 0.52 m (three diverge) with one window and 0.25 m
+#: (one diverges) when scored on the raw noisy outputs.
 AUTO_WINDOWS = (1, 2)
-NOISY_AUTO_WINDOWS = (1,)
 #: Radius of the excitation's data ring, per DOF, in circle radii (record_excitation --cover).
 #: 4-DOF: 1.6, as in the 4-DOF sample bag (0.8 m about a 0.5 m circle). 40 s, 45 ms deadline,
 #: collection seeds 0/1/2: c_prec 0.131/0.092/0.270 m, against 0.249/0.193/0.318 m at 1.0.
@@ -118,7 +120,7 @@ class Scenario:
     seed: int = 0
     collect_duration: float = 60.0  #: excitation [s]
     #: build_hankel: number of windows chosen automatically for hr_y (0: the scenario's
-    #: default, chosen among AUTO_WINDOWS or NOISY_AUTO_WINDOWS), or None: the whole bag
+    #: default, chosen among AUTO_WINDOWS), or None: the whole bag
     auto_windows: int | None = 0
     hr_y: float = 2.5
     lead_in: float = 3.0  #: s to blend from rest onto the circle
@@ -133,7 +135,7 @@ class Scenario:
     def windows(self) -> tuple[int, ...] | None:
         """Candidate numbers of Hankel windows for build_hankel (None: the whole bag)."""
         if self.auto_windows == 0:
-            return NOISY_AUTO_WINDOWS if self.noise > 0 else AUTO_WINDOWS
+            return AUTO_WINDOWS
         return None if self.auto_windows is None else (int(self.auto_windows),)
 
     def smooth_outputs_hz(self) -> float | None:
@@ -273,7 +275,13 @@ def build(sc: Scenario, bags, out: str | Path, report_dir: str | Path | None = N
     With several candidate window counts (Scenario.windows) each is built and the one with
     the lowest held-out prediction error is written (`held_out_error`).
     """
-    from deepc_ros.tools.build_hankel import BuildError, build_from_series, read_bags
+    from deepc_ros.tools.build_hankel import (
+        BuildError,
+        build_from_series,
+        read_bags,
+        roles_needed,
+        smooth_output_series,
+    )
 
     p = sc.controller_params()
     bags = [str(b) for b in bags]
@@ -293,10 +301,15 @@ def build(sc: Scenario, bags, out: str | Path, report_dir: str | Path | None = N
             return build_from_series(series, bags, str(out), report_dir=report_dir, **common)
         k = choices[0]
         if len(choices) > 1:
+            # scored on the data the artifact is built from (smoothed outputs, when smoothing)
+            held_out = series
+            if common["smooth_outputs_hz"] is not None:
+                need = roles_needed(common["inputs"], common["outputs"])
+                held_out = smooth_output_series(series, bags, need, common["smooth_outputs_hz"])
             scored = []
             for c in choices:
                 d = build_from_series(series, bags, None, auto_windows=c, hr_y=sc.hr_y, **common)
-                scored.append((held_out_error(d, series, bags), c))
+                scored.append((held_out_error(d, held_out, bags), c))
             k = min(scored, key=lambda e: (not math.isfinite(e[0]), e[0]))[1]
         return build_from_series(
             series, bags, str(out), auto_windows=k, hr_y=sc.hr_y, report_dir=report_dir, **common
