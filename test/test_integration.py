@@ -111,6 +111,30 @@ def test_the_pipeline_hands_its_solver_choice_to_the_node_as_parameters(tmp_path
     )  # fmt: skip
 
 
+def test_with_noise_the_window_choice_is_scored_on_the_smoothed_outputs(tmp_path, monkeypatch):
+    """The held-out prediction error that picks one or two windows sees the data the artifact
+    is built from: with noise the smoothed outputs, not the raw noisy ones."""
+    from deepc_ros.tools import pipeline as pl
+    from deepc_ros.tools.build_hankel import read_bags
+
+    seen = []
+    orig = pl.held_out_error
+
+    def spy(data, series_list, sources):
+        seen.append(series_list)
+        return orig(data, series_list, sources)
+
+    monkeypatch.setattr(pl, "held_out_error", spy)
+    raw = read_bags([str(_need(BAG_2DOF))])[0]["shovel_position"].values
+    for noise, smoothed in ((0.0, False), (0.02, True)):
+        seen.clear()
+        data = build(Scenario(noise=noise), [BAG_2DOF], tmp_path / f"h{noise}.npz")
+        assert len(seen) == len(pl.AUTO_WINDOWS)  # every candidate count was scored
+        scored = seen[0][0]["shovel_position"].values
+        assert np.allclose(scored, raw, equal_nan=True) != smoothed
+        assert (data.meta["smooth_outputs_hz"] is not None) == smoothed
+
+
 def test_demo_refuses_to_overwrite_a_foreign_directory(tmp_path, capsys):
     (tmp_path / "keep.txt").write_text("mine")
     assert demo.main(["--out", str(tmp_path)]) == 1
