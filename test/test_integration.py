@@ -34,10 +34,9 @@ C_PREC_FRESH, E_MAX_FRESH = C_PREC_2DOF, E_MAX_2DOF
 C_PREC_4DOF = 0.10
 #: Shovel-angle mismatch: the 2-DOF target (measured 0.020 m at 45 deg, 0.018 m at 0 deg).
 MISMATCH_BOUND = C_PREC_2DOF
-#: eta = 0.02 misses the 0.05 m target so far: measured 0.103 m with the noisy defaults
+#: eta = 0.02 misses the 0.05 m target so far: measured 0.089 m with the noisy defaults
 #: (squared sigma penalty, one or two windows by held-out error on the smoothed outputs;
-#: 0.074 m with one window, which diverges on three of eight other scenarios; 0.121 m with
-#: the l1 slack)
+#: 0.121 m with the l1 slack and one window)
 NOISE_BOUND = 0.15
 #: A generous solver deadline: in lockstep the loop waits for the solve, so the closed loop
 #: depends little on the machine's load (the 50 ms budget is measured by the demo). The OSQP

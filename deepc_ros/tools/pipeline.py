@@ -77,9 +77,11 @@ CONTROLLER_DEFAULTS = {dof: {**_DEEPC_DEFAULTS, **SOLVER_SETTINGS} for dof in (2
 #: gives 0.119 m, and with noise-free measurements on the same data 0.063 m, noise-free
 #: data with noisy measurements 0.56 m: the online noise is the larger part. l2 with
 #: lambda_y 1e3/3e3/1e4/3e4/1e5: 0.080/0.073/0.066-0.070/0.072/0.136 m; T_ini 10/30 at 1e4:
-#: 0.29/0.069 m; lambda_g 3/100: 0.073/0.167 m. Over eight scenarios (README) l2 is better in
-#: five (seed 2: 1.12 -> 0.29 m), worse in two; both diverge in three of them.
-NOISY_DEFAULTS = {"t_ini": 20, "lambda_g": 30.0, "lambda_y": 1.0e4, "sigma_norm": "l2"}
+#: 0.29/0.069 m; lambda_g 3/100: 0.073/0.167 m (one window). Over the eight noisy scenarios
+#: of the README (window count by held-out error), mean c_prec: lambda_g 30 / lambda_y 1e4
+#: 0.195 m, lambda_g 10 with lambda_y 1e4 / 3e3 / 1e3: 0.162 / 0.145 / 0.150 m, lambda_g 3:
+#: 0.39 m (two diverge).
+NOISY_DEFAULTS = {"t_ini": 20, "lambda_g": 10.0, "lambda_y": 3.0e3, "sigma_norm": "l2"}
 #: With noise the recorded outputs are smoothed before the Hankel matrix is built
 #: (build_hankel --smooth-outputs, zero-phase, Hz). Measured at eta = 0.02, 30 s, 45 ms
 #: deadline, four circles: c_prec 0.87/0.52/1.49/1.14 m (drift) raw, 0.12/0.21/0.16/0.11 m.
