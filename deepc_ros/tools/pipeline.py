@@ -93,9 +93,9 @@ NOISY_SMOOTH_OUTPUTS_HZ = 0.7
 #: So both are built and the one whose held-out N-step prediction error is lower is kept
 #: (fitness.prediction_error on the rest of the recording): it picked the better one in all
 #: five cases measured. With noise the same choice, scored on the smoothed outputs the
-#: artifact is built from: over eight noisy scenarios (eta 0.02, 30 s, README) c_prec averages
-#: 0.20 m and none diverges, against 0.52 m (three diverge) with one window and 0.25 m
-#: (one diverges) when scored on the raw noisy outputs.
+#: artifact is built from: over eight noisy scenarios (eta 0.02, 30 s, README; lambda_g 30,
+#: lambda_y 1e4) c_prec averages 0.20 m and none diverges, against 0.52 m (three diverge) with
+#: one window and 0.25 m (one diverges) when scored on the raw noisy outputs.
 AUTO_WINDOWS = (1, 2)
 #: Radius of the excitation's data ring, per DOF, in circle radii (record_excitation --cover).
 #: 4-DOF: 1.6, as in the 4-DOF sample bag (0.8 m about a 0.5 m circle). 40 s, 45 ms deadline,
