@@ -80,7 +80,7 @@ CONTROLLER_DEFAULTS = {dof: {**_DEEPC_DEFAULTS, **SOLVER_SETTINGS} for dof in (2
 #: 0.29/0.069 m; lambda_g 3/100: 0.073/0.167 m (one window). Over the eight noisy scenarios
 #: of the README (window count by held-out error), mean c_prec: lambda_g 30 / lambda_y 1e4
 #: 0.195 m, lambda_g 10 with lambda_y 1e4 / 3e3 / 1e3: 0.162 / 0.145 / 0.150 m, lambda_g 3:
-#: 0.39 m (two diverge).
+#: 0.39 m (two diverge); at 10 / 3e3, T_ini 15 / 30: 0.26 / 0.33 m, a 120 s collection 0.171 m.
 NOISY_DEFAULTS = {"t_ini": 20, "lambda_g": 10.0, "lambda_y": 3.0e3, "sigma_norm": "l2"}
 #: With noise the recorded outputs are smoothed before the Hankel matrix is built
 #: (build_hankel --smooth-outputs, zero-phase, Hz). Measured at eta = 0.02, 30 s, 45 ms
