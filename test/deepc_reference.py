@@ -23,7 +23,7 @@ def solve_reference(data, cfg, Q, R, u_ini, y_ini, r, u_min, u_max, y_min=None, 
     else:
         sigma = cp.Variable(t * p)
         cons.append(data.Yp @ g == y_ini.reshape(-1) + sigma)
-        norm = cp.sum_squares if getattr(cfg, "sigma_norm", "l1") == "l2" else cp.norm1
+        norm = cp.sum_squares if cfg.sigma_norm == "l2" else cp.norm1
         cost += cfg.lambda_y * norm(sigma)
     for k in range(n):
         cost += cp.quad_form(y[k] - r[k], Q) + cp.quad_form(u[k], R)

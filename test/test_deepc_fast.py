@@ -253,7 +253,7 @@ def test_squared_sigma_option_is_exact_with_both_solvers(seed):
     data, u_ini, y_ini, r = _lti_instance(seed)
     kw = dict(lambda_y=30.0, sigma_norm="l2")
     dense = DeePC(data, _config(**kw))
-    ref_cost, ref_u, _, ref_g = solve_reference_of(dense, u_ini, y_ini, r)
+    ref_cost, ref_u, _, _ = solve_reference_of(dense, u_ini, y_ini, r)
     a = dense.solve(u_ini, y_ini, r)
     b = DeePC(data, _config(**kw, solver="osqp", eps_abs=1e-7, eps_rel=1e-7)).solve(
         u_ini, y_ini, r

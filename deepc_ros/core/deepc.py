@@ -695,9 +695,8 @@ class DeePC:
         if cfg.lambda_g > 0:
             cost += cfg.lambda_g * float(np.abs(g).sum())
         if cfg.lambda_y != math.inf and cfg.lambda_y > 0 and sigma is not None:
-            s = np.asarray(sigma, dtype=float)
-            norm = float(s.ravel() @ s.ravel()) if cfg.sigma_norm == "l2" else np.abs(s).sum()
-            cost += cfg.lambda_y * float(norm)
+            s = np.asarray(sigma, dtype=float).ravel()
+            cost += cfg.lambda_y * float(s @ s if cfg.sigma_norm == "l2" else np.abs(s).sum())
         return cost
 
     # --- solve ---------------------------------------------------------------------------
