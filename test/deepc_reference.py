@@ -6,9 +6,12 @@ import cvxpy as cp
 import numpy as np
 
 
-def solve_reference(data, cfg, Q, R, u_ini, y_ini, r, u_min, u_max, y_min=None, y_max=None):
+def solve_reference(
+    data, cfg, Q, R, u_ini, y_ini, r, u_min, u_max, y_min=None, y_max=None, u_ref=None
+):
     """Return (cost, u, y, g) of the section-4 problem written directly from the formula."""
     n, t, m, p = cfg.n, cfg.t_ini, data.m, data.p
+    u_ref = np.zeros((n, m)) if u_ref is None else np.broadcast_to(u_ref, (n, m))
     g = cp.Variable(data.columns)
     u = cp.Variable((n, m))
     y = cp.Variable((n, p))
@@ -26,7 +29,7 @@ def solve_reference(data, cfg, Q, R, u_ini, y_ini, r, u_min, u_max, y_min=None, 
         norm = cp.sum_squares if cfg.sigma_norm == "l2" else cp.norm1
         cost += cfg.lambda_y * norm(sigma)
     for k in range(n):
-        cost += cp.quad_form(y[k] - r[k], Q) + cp.quad_form(u[k], R)
+        cost += cp.quad_form(y[k] - r[k], Q) + cp.quad_form(u[k] - u_ref[k], R)
         du = u[k] - (u_ini[-1] if k == 0 else u[k - 1])
         cost += cfg.lambda_u * cp.norm_inf(du)
         cons += [u[k] >= u_min, u[k] <= u_max]
@@ -59,9 +62,9 @@ def random_lti_trajectory(seed, m=2, p=2, nx=4, T=90, noise=0.01):
     return u, y, rng
 
 
-def solve_reference_of(ctrl, u_ini, y_ini, r, output_bounds=False):
+def solve_reference_of(ctrl, u_ini, y_ini, r, output_bounds=False, u_ref=None):
     """solve_reference with the weights and bounds a DeePC instance resolved from its config."""
     return solve_reference(
         ctrl.data, ctrl.config, ctrl.Q, ctrl.R, u_ini, y_ini, r, ctrl.u_min, ctrl.u_max,
-        ctrl.y_min if output_bounds else None, ctrl.y_max if output_bounds else None,
+        ctrl.y_min if output_bounds else None, ctrl.y_max if output_bounds else None, u_ref,
     )  # fmt: skip

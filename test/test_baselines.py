@@ -93,6 +93,23 @@ def test_mpc_tracks_better_than_zero_and_respects_limits(arx_data):
     assert math.isfinite(plan.cost) and plan.cost >= 0
 
 
+def test_mpc_input_reference_pulls_the_plan_like_deepc(arx_data):
+    """ARX-MPC gets the same input cost ||u - u_ref||_R^2 as DeePC (the 4-DOF hold)."""
+    model = ARXModel.identify(arx_data, na=2, nb=3)
+    mpc = ARXMPC(model, n=8, dt=0.05, Q=[1.0, 1.0], R=[50.0, 50.0], lambda_u=1e-6,
+                 lambda_a=1e-6, u_min=-0.5, u_max=0.5)  # fmt: skip
+    u_ini = np.zeros((6, 2))
+    y_ini = _simulate(np.zeros((6, 2)))
+    r = np.tile(y_ini[-1], (8, 1))
+    plain = mpc.solve(u_ini, y_ini, r)
+    held = mpc.solve(u_ini, y_ini, r, u_ref=np.array([0.2, -0.1]))
+    shift = held.u.mean(axis=0) - plain.u.mean(axis=0)
+    assert shift[0] > 0.05 and shift[1] < -0.02, shift
+    e, du = held.y.reshape(-1) - r.reshape(-1), (held.u - [0.2, -0.1]).reshape(-1)
+    assert held.status == "solved"
+    assert math.isclose(held.cost, e @ e + 50.0 * du @ du, rel_tol=1e-4)  # lambda's ~ 0
+
+
 def test_arx_factory_uses_controller_settings(arx_data):
     settings = {"n": 8, "dt": 0.05, "Q": np.ones(2), "R": np.ones(2), "lambda_u": 0.0,
                 "lambda_a": 0.0, "u_min": -np.ones(2), "u_max": np.ones(2), "pairing": "same",

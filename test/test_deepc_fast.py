@@ -270,6 +270,36 @@ def test_squared_sigma_option_is_exact_with_both_solvers(seed):
     assert abs(l1.cost - a.cost) > 1e-3 * a.cost
 
 
+@pytest.mark.parametrize("seed", range(2))
+def test_input_reference_is_exact_with_both_solvers(seed):
+    """solve(..., u_ref=...) minimises ||u_k - u_ref,k||_R^2 (the hold of redundant joints):
+    both solvers reach the oracle's optimum of that problem, the plan moves toward u_ref,
+    and u_ref None or zero is the thesis's problem."""
+    data, u_ini, y_ini, r = _lti_instance(seed)
+    kw = dict(R=50.0)
+    u_ref = np.array([0.3, -0.2])
+    dense = DeePC(data, _config(**kw))
+    ref_cost, ref_u, _, _ = solve_reference_of(dense, u_ini, y_ini, r, u_ref=u_ref)
+    a = dense.solve(u_ini, y_ini, r, u_ref=u_ref)
+    osqp_ctrl = DeePC(data, _config(**kw, solver="osqp", eps_abs=1e-7, eps_rel=1e-7))
+    b = osqp_ctrl.solve(u_ini, y_ini, np.asarray(r), u_ref=np.tile(u_ref, (r.shape[0], 1)))
+    for sol in (a, b):
+        assert sol.ok, sol.status
+        assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
+        np.testing.assert_allclose(sol.u, ref_u, atol=2e-3)
+    plain = DeePC(data, _config(**kw)).solve(u_ini, y_ini, r)
+    zero = DeePC(data, _config(**kw)).solve(u_ini, y_ini, r, u_ref=np.zeros(2))
+    np.testing.assert_allclose(zero.u, plain.u, atol=1e-9)
+    assert abs(zero.cost - plain.cost) <= 1e-9 * plain.cost
+    # the pull: the mean input moves toward u_ref on both channels
+    shift = a.u.mean(axis=0) - plain.u.mean(axis=0)
+    assert np.all(np.sign(shift) == np.sign(u_ref)), shift
+    with pytest.raises(ValueError, match="u_ref contains NaN"):
+        dense.solve(u_ini, y_ini, r, u_ref=np.array([np.nan, 0.0]))
+    with pytest.raises(ValueError, match="u_ref must have shape"):
+        dense.solve(u_ini, y_ini, r, u_ref=np.zeros(3))
+
+
 def test_unknown_sigma_norm_is_rejected_by_name():
     with pytest.raises(ValueError, match="sigma_norm must be one of l1, l2"):
         DeePCConfig(sigma_norm="l3")

@@ -211,10 +211,15 @@ class ARXMPC:
         hi = np.concatenate((c, inf, -h, infa, self._hi_box))
         return lo, hi
 
-    def solve(self, u_ini, y_ini, r) -> Plan:
-        """Plan for the histories (oldest row first) and reference r (n, p)."""
+    def solve(self, u_ini, y_ini, r, u_ref=None) -> Plan:
+        """Plan for the histories (oldest row first) and reference r (n, p).
+
+        u_ref (m,): input reference of the input cost ||u - u_ref||_R^2, as in DeePC.solve.
+        """
         u_ini, y_ini = np.asarray(u_ini, float), np.asarray(y_ini, float)
         r = np.asarray(r, float).reshape(-1)
+        ur = np.zeros(self.n * self.m) if u_ref is None else np.tile(np.asarray(u_ref, float),
+                                                                        self.n)  # fmt: skip
         if self.pairing == "same":
             x0 = self.model.state(y_ini, u_ini)
         else:
@@ -225,9 +230,10 @@ class ARXMPC:
         y_prev = y_ini[-1]
         h = self.Dy @ free
         h[: self.p] += y_prev / self.dt**2
-        q = np.concatenate(
-            (2 * self.G.T @ self.Q @ (free - r), np.full(ns, self.lu), np.full(ne, self.la))
-        )
+        q = np.concatenate((
+            2 * self.G.T @ self.Q @ (free - r) - 2 * self._Rb @ ur,
+            np.full(ns, self.lu), np.full(ne, self.la),
+        ))  # fmt: skip
         lo, hi = self._bounds(u_ini[-1], h)
         t0 = time.perf_counter()
         self._solver.update(q=q, l=lo, u=hi)
@@ -244,7 +250,7 @@ class ARXMPC:
         du = np.diff(np.concatenate((u_ini[-1], u)).reshape(-1, self.m), axis=0)
         acc = self.Dy @ y + np.concatenate((y_prev / self.dt**2, np.zeros((ne - 1) * self.p)))
         cost = float(
-            (y - r) @ self.Q @ (y - r) + u @ self._Rb @ u
+            (y - r) @ self.Q @ (y - r) + (u - ur) @ self._Rb @ (u - ur)
             + self.lu * np.abs(du).max(axis=1).sum()
             + self.la * (np.abs(acc.reshape(ne, self.p)).max(axis=1).sum() if ne else 0.0)
         )  # fmt: skip
@@ -272,7 +278,9 @@ class JointPID:
         self._integral = np.zeros(2)
         self._prev_err = None
 
-    def solve(self, u_ini, y_ini, r) -> Plan:
+    def solve(self, u_ini, y_ini, r, u_ref=None) -> Plan:
+        """Plan from the IK joint error; u_ref (the hold) is not used: the joints beyond boom
+        and dipper are commanded zero, which holds them."""
         t0 = time.perf_counter()
         r = np.asarray(r, float)
         q = self.ik(*np.asarray(y_ini, float)[-1][:2])

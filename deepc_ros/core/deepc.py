@@ -2,12 +2,17 @@
 
 The problem (DESIGN.md section 4, the contract for ``DeePCSolution.cost``)::
 
-    min  sum_{k=0}^{N-1} ( ||y_k - r_k||^2_Q + ||u_k||^2_R + lambda_u ||du_k||_inf )
+    min  sum_{k=0}^{N-1} ( ||y_k - r_k||^2_Q + ||u_k - u_ref,k||^2_R + lambda_u ||du_k||_inf )
        + sum_{k=0}^{N-2} lambda_a ||a_k||_inf + lambda_g ||g||_1 + lambda_y ||sigma||_1
     s.t. [Up; Yp; Uf; Yf] g = [u_ini; y_ini + sigma; u; y]
          du_0 = u_0 - u_ini[-1],  du_k = u_k - u_{k-1}
          a_0 = (y_1 - 2 y_0 + y_ini[-1]) / dt^2,  a_k = (y_{k+1} - 2 y_k + y_{k-1}) / dt^2
          u_min <= u_k <= u_max,  y_min <= y_k <= y_max (when given)
+
+u_ref is zero unless the caller passes one (``solve(..., u_ref=...)``): the thesis's
+||u_k||^2_R. The controller passes a small velocity toward a hold pose for redundant joints
+(4-DOF: telescope and shovel, ``control_loop.LoopConfig.hold``), so that their null-space
+motion, which the tracking cost does not see, stays inside the data's range.
 
 ``sigma_norm='l2'`` replaces lambda_y ||sigma||_1 by lambda_y ||sigma||_2^2: a different
 problem (not the thesis's), offered as an explicit option for noisy outputs. The l1 slack
@@ -382,13 +387,16 @@ class DeePC:
         """The condensed form of (6.3) itself (the soft variant when lambda_y is finite)."""
         return self._dense["qp"]
 
-    def _dense_vectors(self, u_ini, y_ini, r, variant=None) -> QPVectors:
+    def _dense_vectors(self, u_ini, y_ini, r, variant=None, u_ref=None) -> QPVectors:
         var = self._dense if variant is None else variant
         m, p, n = self.m, self.p, self.config.n
         ny = var["ny"]
         q = np.zeros(var["qp"].rf)
         q[ny + n * m :] = -2.0 * (r @ self.Q).reshape(-1)
         const = float(np.einsum("ki,ij,kj->", r, self.Q, r))
+        if u_ref is not None:  # ||u_k - u_ref,k||_R^2
+            q[ny : ny + n * m] = -2.0 * (u_ref @ self.R).reshape(-1)
+            const += float(np.einsum("ki,ij,kj->", u_ref, self.R, u_ref))
         if ny and self.config.sigma_norm == "l2":  # lambda_y ||Yp_J g - y_J||^2
             y_soft = y_ini.reshape(-1)[var["soft_rows"]]
             q[:ny] = -2.0 * self.config.lambda_y * y_soft
@@ -411,7 +419,7 @@ class DeePC:
             const=const,
         )
 
-    def _solve_penalty_shortcut(self, u_ini, y_ini, r, deadline):
+    def _solve_penalty_shortcut(self, u_ini, y_ini, r, u_ref, deadline):
         """Exact penalty, as an active set on the sigma rows: (QPResult, vectors, variant, route).
 
         Solve with sigma_j = 0 on all rows but those freed in the last accepted variant; while
@@ -427,7 +435,7 @@ class DeePC:
         J = self._penalty_J
         for _ in range(PENALTY_ROUNDS):
             var = self._variant(J)
-            v = self._dense_vectors(u_ini, y_ini, r, var)
+            v = self._dense_vectors(u_ini, y_ini, r, var, u_ref)
             res = _solve_until(var["qp"], v, deadline)
             if res.status == "time_limit":
                 return res, v, var, "time_limit"
@@ -445,7 +453,7 @@ class DeePC:
         self._penalty_skip = PENALTY_RETRY
         return None, None, None, "soft"
 
-    def _solve_dense(self, u_ini, y_ini, r) -> DeePCSolution:
+    def _solve_dense(self, u_ini, y_ini, r, u_ref) -> DeePCSolution:
         cfg, n, m, p, t = self.config, self.config.n, self.m, self.p, self.config.t_ini
         t0 = time.perf_counter()
         deadline = None if cfg.time_limit is None else t0 + cfg.time_limit
@@ -454,11 +462,11 @@ class DeePC:
             self._penalty_skip -= 1
             shortcut = "skipped"
         elif self._penalty_variants is not None:
-            res, v, var, route = self._solve_penalty_shortcut(u_ini, y_ini, r, deadline)
+            res, v, var, route = self._solve_penalty_shortcut(u_ini, y_ini, r, u_ref, deadline)
             shortcut = "tried"
         if res is None:
             var = self._dense
-            v = self._dense_vectors(u_ini, y_ini, r)
+            v = self._dense_vectors(u_ini, y_ini, r, None, u_ref)
             res = _solve_until(var["qp"], v, deadline)
         qp = var["qp"]
         solve_time = time.perf_counter() - t0
@@ -484,7 +492,7 @@ class DeePC:
             y=yy,
             g=g.copy(),
             sigma=sigma,
-            cost=self.cost_of(u_ini, y_ini, r, g, uu, yy, sigma),
+            cost=self.cost_of(u_ini, y_ini, r, g, uu, yy, sigma, u_ref),
             status=res.status,
             solve_time=solve_time,
             iterations=res.iterations + res.face_solves,
@@ -616,14 +624,22 @@ class DeePC:
         self._flags = dict(sigma=use_sigma, ts=use_ts, tg=use_tg, su=use_su, sa=use_sa)
 
     # --- per-step data -------------------------------------------------------------------
-    def _check_inputs(self, u_ini, y_ini, r):
+    def _check_inputs(self, u_ini, y_ini, r, u_ref=None):
+        """(u_ini, y_ini, r, u_ref) as float arrays of their shapes; u_ref (m,) is one row
+        for every step, None stays None (the thesis's ||u_k||_R)."""
         t, n, m, p = self.config.t_ini, self.config.n, self.m, self.p
         out = []
+        if u_ref is not None and np.ndim(u_ref) == 1 and np.size(u_ref) == m:
+            u_ref = np.tile(np.asarray(u_ref, dtype=float), (n, 1))
         for name, a, shape in (
             ("u_ini", u_ini, (t, m)),
             ("y_ini", y_ini, (t, p)),
             ("r", r, (n, p)),
+            ("u_ref", u_ref, (n, m)),
         ):
+            if a is None and name == "u_ref":
+                out.append(None)
+                continue
             a = np.asarray(a, dtype=float)
             if a.shape != shape:
                 if a.size == shape[0] * shape[1] and a.ndim == 1:
@@ -635,7 +651,7 @@ class DeePC:
             out.append(a)
         return out
 
-    def _vectors(self, u_ini, y_ini, r):
+    def _vectors(self, u_ini, y_ini, r, u_ref=None):
         l, u = self._l0.copy(), self._u0.copy()
         rw = self._rows
         l[rw["Up"]] = u[rw["Up"]] = u_ini.reshape(-1)
@@ -650,6 +666,8 @@ class DeePC:
             l[rw["sa_lo"].start : rw["sa_lo"].start + p] = -y_ini[-1]
         q = self._q0.copy()
         q[self._sl["y"]] = -2.0 * (r @ self.Q).reshape(-1)
+        if u_ref is not None:
+            q[self._sl["u"]] = -2.0 * (u_ref @ self.R).reshape(-1)
         return q, l, u
 
     def _shifted(self, x: np.ndarray) -> np.ndarray:
@@ -677,14 +695,17 @@ class DeePC:
         self._reset_penalty()
 
     # --- the objective -------------------------------------------------------------------
-    def cost_of(self, u_ini, y_ini, r, g, u, y, sigma=None) -> float:
+    def cost_of(self, u_ini, y_ini, r, g, u, y, sigma=None, u_ref=None) -> float:
         """Value of the section-4 objective at (g, u, y, sigma); no 1/2, r'Qr included."""
         cfg = self.config
         u_ini, y_ini, r = (np.asarray(a, dtype=float) for a in (u_ini, y_ini, r))
         u = np.asarray(u, dtype=float).reshape(cfg.n, self.m)
         y = np.asarray(y, dtype=float).reshape(cfg.n, self.p)
         e = y - r
-        cost = float(np.einsum("ki,ij,kj->", e, self.Q, e) + np.einsum("ki,ij,kj->", u, self.R, u))
+        du_ref = u if u_ref is None else u - np.broadcast_to(np.asarray(u_ref, float), u.shape)
+        cost = float(
+            np.einsum("ki,ij,kj->", e, self.Q, e) + np.einsum("ki,ij,kj->", du_ref, self.R, du_ref)
+        )
         if cfg.lambda_u > 0:
             du = np.diff(np.vstack([u_ini[-1:], u]), axis=0)
             cost += cfg.lambda_u * float(np.abs(du).max(axis=1).sum())
@@ -753,12 +774,16 @@ class DeePC:
         out["iterations"] = first["iterations"] + second["iterations"]
         return {**out, "refine": second["status"], "refined": keep}
 
-    def solve(self, u_ini, y_ini, r) -> DeePCSolution:
-        """Solve (6.3) for the past u_ini (t_ini, m), y_ini (t_ini, p) and reference r (n, p)."""
-        u_ini, y_ini, r = self._check_inputs(u_ini, y_ini, r)
+    def solve(self, u_ini, y_ini, r, u_ref=None) -> DeePCSolution:
+        """Solve (6.3) for the past u_ini (t_ini, m), y_ini (t_ini, p) and reference r (n, p).
+
+        u_ref: optional input reference, (n, m) or (m,) for every step; the input cost is then
+        ||u_k - u_ref,k||_R^2 (None: ||u_k||_R^2, the thesis's problem).
+        """
+        u_ini, y_ini, r, u_ref = self._check_inputs(u_ini, y_ini, r, u_ref)
         if self.config.solver != "osqp":
-            return self._solve_dense(u_ini, y_ini, r)
-        q, l, u = self._vectors(u_ini, y_ini, r)
+            return self._solve_dense(u_ini, y_ini, r, u_ref)
+        q, l, u = self._vectors(u_ini, y_ini, r, u_ref)
         t0 = time.perf_counter()
         self._solver.update(q=q, l=l, u=u)
         if self.config.warm_start and self._prev is not None:
@@ -801,7 +826,7 @@ class DeePC:
             y=yy,
             g=g.copy(),
             sigma=sigma,
-            cost=self.cost_of(u_ini, y_ini, r, g, uu, yy, sigma),
+            cost=self.cost_of(u_ini, y_ini, r, g, uu, yy, sigma, u_ref),
             status=status,
             solve_time=solve_time,
             iterations=iters,
