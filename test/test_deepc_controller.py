@@ -36,7 +36,15 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from deepc_ros.core.control_loop import ERROR, OK, WARN, ControlLoop, LoopConfig, check_artifact
+from deepc_ros.core.control_loop import (
+    ERROR,
+    OK,
+    WARN,
+    ControlLoop,
+    JointHold,
+    LoopConfig,
+    check_artifact,
+)
 from deepc_ros.core.hankel import HankelData
 from deepc_ros.nodes.common import stamp_from_seconds
 from deepc_ros.nodes.deepc_controller import DeePCController
@@ -135,10 +143,13 @@ class FakeSolver:
         self.statuses = list(statuses)
         self.plan = plan
         self.calls = []
+        self.u_refs = []
         self.resets = 0
 
-    def solve(self, u_ini, y_ini, r):
+    def solve(self, u_ini, y_ini, r, **kwargs):
         self.calls.append((u_ini.copy(), y_ini.copy(), r.copy()))
+        self.u_refs.append(kwargs.pop("u_ref", None))
+        assert not kwargs, kwargs
         status = self.statuses.pop(0) if self.statuses else "solved"
         if status == "raise":
             raise RuntimeError("solver crashed")
@@ -191,6 +202,51 @@ def test_loop_fills_history_with_zero_then_uses_the_commands_it_sent(pairing):
     u_ini2, _, _ = solver.calls[1]
     np.testing.assert_array_equal(u_ini2[-1], first[0].u)  # the command sent at tick 3
     assert loop.cfg.horizon_offset == (0 if pairing == "same" else 1)
+
+
+def test_hold_pulls_held_joints_toward_the_pose_of_the_first_tick():
+    """JointHold: u_ref = clip(gain (pose - q)) on the held inputs, 0 elsewhere; the pose is
+    latched at the first tick; missing joint positions are a fault (zero, ERROR)."""
+    hold = JointHold(inputs=(1,), gain=0.5, max_rate=0.1)
+    loop, solver = make_loop(hold=hold)
+    q_of = lambda k: np.array([0.0, 1.0 + 0.02 * k])  # noqa: E731  the held joint drifts
+    for k in range(6):
+        loop.tick(k * DT, [k, -k], k * DT, np.zeros((4, 2)), joints=q_of(k))
+    assert loop.hold_position == (1.0,)
+    assert len(solver.u_refs) == 3
+    for k, u_ref in zip(range(3, 6), solver.u_refs, strict=True):
+        np.testing.assert_allclose(u_ref, [0.0, 0.5 * (1.0 - q_of(k)[1])])
+    far = loop.tick(6 * DT, [6, -6], 6 * DT, np.zeros((4, 2)), joints=[0.0, 3.0])
+    np.testing.assert_allclose(solver.u_refs[-1], [0.0, -0.1])  # clipped at max_rate
+    assert far.mode == "deepc"
+    missing = loop.tick(7 * DT, [7, -7], 7 * DT, np.zeros((4, 2)), joints=[0.0, np.nan])
+    assert missing.level == ERROR and not np.any(missing.u) and "held joints" in missing.message
+    # a configured pose is used as given; without a hold the solver gets no u_ref at all
+    fixed, solver2 = make_loop(hold=JointHold(inputs=(0,), position=(0.5,)))
+    run = [fixed.tick(k * DT, [k, -k], k * DT, np.zeros((4, 2)), joints=[0.2, 0.0])
+           for k in range(4)]  # fmt: skip
+    assert run[-1].mode == "deepc" and fixed.hold_position == (0.5,)
+    np.testing.assert_allclose(solver2.u_refs[-1], [0.3 * 0.3, 0.0])
+    plain, solver3 = make_loop()
+    run_ticks(plain, 0, 4)
+    assert solver3.u_refs == [None]
+
+
+@pytest.mark.parametrize(
+    ("kw", "expect"),
+    [
+        (dict(inputs=()), "distinct input indices"),
+        (dict(inputs=(1, 1)), "distinct input indices"),
+        (dict(inputs=(0,), gain=-1.0), "gain must be >= 0"),
+        (dict(inputs=(0,), max_rate=0.0), "max_rate must be > 0"),
+        (dict(inputs=(0, 1), position=(0.1,)), "one finite value per hold joint \\(2\\)"),
+    ],
+)
+def test_bad_hold_settings_are_named(kw, expect):
+    with pytest.raises(ValueError, match=expect):
+        JointHold(**kw)
+    with pytest.raises(ValueError, match="exceed the 2 inputs"):
+        make_loop(hold=JointHold(inputs=(2,)))
 
 
 def test_stale_or_non_finite_input_gives_zero_error_and_recovers():
@@ -422,6 +478,12 @@ def assert_safe(rig, n_min):
         ({"outputs": ["boom", "dipper"]}, "must list x and z"),
         ({"reference.radius": -1.0}, "radius"),
         ({"stale_timeout": 0.01}, "'stale_timeout'"),
+        ({"hold.joints": ["telescope"]}, "'hold.joints': ['telescope'] not in 'joints'"),
+        ({"hold.joints": ["dipper"], "hold.gain": -1.0}, "'hold.*': hold gain must be >= 0"),
+        (
+            {"hold.joints": ["dipper"], "hold.position": [0.1, 0.2]},
+            "one finite value per hold joint (1)",
+        ),
     ],
 )
 def test_configure_fails_with_a_message_naming_the_problem(ctx, artifact, overrides, expect):
@@ -638,16 +700,7 @@ def _yaml_params(name: str) -> list:
     Not rclpy's parameter_dict_from_yaml_file: it re-parses str(value), which turns a double
     such as 1e-05 into a string (rcl's own --params-file parser reads it as a double).
     """
-    doc = load_params_file(CONFIG / name)
-
-    def flat(d, prefix=""):
-        for k, v in d.items():
-            if isinstance(v, dict):
-                yield from flat(v, f"{prefix}{k}.")
-            else:
-                yield f"{prefix}{k}", v
-
-    return [Parameter(k, value=v) for k, v in flat(doc)]
+    return [Parameter(k, value=v) for k, v in load_params_file(CONFIG / name).items()]
 
 
 def test_2dof_config_file_carries_the_pipelines_measured_settings():
@@ -659,6 +712,17 @@ def test_2dof_config_file_carries_the_pipelines_measured_settings():
         got = list(values[key]) if isinstance(want, list) else values[key]
         assert got == want, key
     assert values["time_limit"] == 0.045
+
+
+def test_4dof_config_file_holds_the_redundant_joints_as_the_pipeline_does():
+    """config/m545_4dof.yaml carries pipeline.HOLD_4DOF (R 100 and the hold.* parameters)."""
+    from deepc_ros.tools.pipeline import CONTROLLER_DEFAULTS, HOLD_4DOF
+
+    values = {p.name: p.value for p in _yaml_params("m545_4dof.yaml")}
+    for key, want in HOLD_4DOF.items():
+        got = list(values[key]) if isinstance(want, list) else values[key]
+        assert got == want == CONTROLLER_DEFAULTS[4][key], key
+    assert "hold.joints" not in CONTROLLER_DEFAULTS[2]
 
 
 @pytest.mark.ros

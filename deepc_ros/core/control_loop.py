@@ -8,7 +8,9 @@ level and message for the diagnostics. It owns
 - the safety rules: stale or non-finite measurements -> zero command, ERROR, history
   cleared and refilled (automatic recovery); solver 'time_limit' or failure -> the next
   element of the last good plan for up to `max_fallback_ticks`, then zero and ERROR;
-- the run log from which the run metrics (c_prec, e_max, c_obj, t_solve) are computed.
+- the run log from which the run metrics (c_prec, e_max, c_obj, t_solve) are computed;
+- optionally a hold (`JointHold`) of redundant joints: an input reference toward a hold pose
+  for the solver's input cost (``DeePC.solve(..., u_ref=...)``).
 
 Pairing of u and y rows: with ``pairing='next'`` row i of (u_ini, y_ini) holds the command
 sent at tick i and the measurement taken one period later (the data convention of
@@ -53,6 +55,8 @@ class LoopConfig:
     #: shovel-point tracking error [m] that stops the loop for good (zero command, ERROR)
     #: until a new loop is started (the node: deactivate/activate); inf = no guard
     max_tracking_error: float = math.inf
+    #: hold of redundant joints (None: the thesis's input cost ||u||_R^2)
+    hold: JointHold | None = None
 
     def __post_init__(self):
         for name in ("m", "p", "t_ini", "n"):
@@ -78,11 +82,56 @@ class LoopConfig:
             raise ValueError("velocity limits must contain zero (u_min <= 0 <= u_max)")
         object.__setattr__(self, "u_min", lo)
         object.__setattr__(self, "u_max", hi)
+        if self.hold is not None and max(self.hold.inputs) >= self.m:
+            raise ValueError(f"hold inputs {list(self.hold.inputs)} exceed the {self.m} inputs")
 
     @property
     def horizon_offset(self) -> int:
         """Periods from the current tick to horizon row 0 (1 for 'next', 0 for 'same')."""
         return 1 if self.pairing == "next" else 0
+
+
+@dataclass(frozen=True)
+class JointHold:
+    """Keep redundant joints near a pose: the input reference of their velocity commands.
+
+    With 4 joints and the shovel point as the only outputs, telescope and shovel can move in
+    the null space of the tracking cost; in closed loop they drift out of the data's range
+    (the telescope to its end stop), where the data's predictor no longer holds. For the
+    held inputs the solver's input cost becomes ||u - u_ref||_R^2 with
+    u_ref = clip(gain * (position - q), -max_rate, max_rate): a slow pull toward the pose,
+    as strong as R on those joints makes it (pipeline 4-DOF: R 100). Other inputs: u_ref 0.
+    """
+
+    #: indices of the held joints among the controller's inputs
+    inputs: tuple[int, ...]
+    gain: float = 0.3  #: 1/s
+    max_rate: float = 0.1  #: rad/s or m/s
+    #: hold pose of the held joints (same order); None: their position at the first tick
+    position: tuple[float, ...] | None = None
+
+    def __post_init__(self):
+        idx = tuple(int(i) for i in self.inputs)
+        object.__setattr__(self, "inputs", idx)
+        if not idx or len(set(idx)) != len(idx) or min(idx) < 0:
+            raise ValueError(f"hold inputs must be distinct input indices, got {idx}")
+        if not (math.isfinite(self.gain) and self.gain >= 0.0):
+            raise ValueError(f"hold gain must be >= 0 (1/s), got {self.gain}")
+        if not (math.isfinite(self.max_rate) and self.max_rate > 0.0):
+            raise ValueError(f"hold max_rate must be > 0, got {self.max_rate}")
+        if self.position is not None:
+            pos = tuple(float(v) for v in self.position)
+            if len(pos) != len(idx) or not all(math.isfinite(v) for v in pos):
+                raise ValueError(
+                    f"hold position needs one finite value per hold joint ({len(idx)}), "
+                    f"got {list(self.position)}"
+                )
+            object.__setattr__(self, "position", pos)
+
+    def u_ref(self, q_held, position) -> np.ndarray:
+        """Velocity reference (k,) of the held joints at positions q_held toward `position`."""
+        e = np.asarray(position, dtype=float) - np.asarray(q_held, dtype=float)
+        return np.clip(self.gain * e, -self.max_rate, self.max_rate)
 
 
 @dataclass
@@ -121,7 +170,8 @@ def check_artifact(meta: dict, *, inputs, outputs, t_ini: int, n: int, dt: float
 class ControlLoop:
     """History buffers, staleness checks and the fallback state machine of the controller.
 
-    `solver.solve(u_ini, y_ini, r)` is the DeePC solve (``DeePC``); anything it raises or
+    `solver.solve(u_ini, y_ini, r)` is the DeePC solve (``DeePC``; with a hold it gets the
+    keyword ``u_ref``, the (m,) input reference of this tick); anything it raises or
     returns that is not a finite 'solved'/'solved_inaccurate' plan counts as a failure.
     ``solver.reset()``, when it exists, is called whenever the history restarts, so the
     next solve does not warm-start from a plan that no longer fits.
@@ -138,6 +188,9 @@ class ControlLoop:
         self._faulted = False
         self._tracking = False
         self._tripped = ""  # message of the tracking-error guard once it has tripped
+        hold = config.hold
+        self._hold_position = None if hold is None or hold.position is None else hold.position
+        self._u_ref = None  # the input reference of this tick's solve (hold)
         self.counts = {
             "ticks": 0,
             "solves": 0,
@@ -184,13 +237,16 @@ class ControlLoop:
         return u, y
 
     # ------------------------------------------------------------------- tick
-    def tick(self, t: float, y, y_time, r, *, point=None, point_ref=None) -> TickResult:
+    def tick(
+        self, t: float, y, y_time, r, *, point=None, point_ref=None, joints=None
+    ) -> TickResult:
         """Decide the command for the tick at time `t` (s).
 
         `y` (p,) is the latest measurement of the outputs, `y_time` the time it was taken or
         received (the oldest over the topics it is built from; None if one never arrived),
         `r` (n, p) the reference horizon or None if there is no reference yet. `point` and
         `point_ref` (shovel x, z and the reference for it now) go into the run log only.
+        `joints` (m,): positions of the input joints, needed with a hold (config.hold).
         """
         self.counts["ticks"] += 1
         if self._last_t is not None and t < self._last_t:
@@ -198,7 +254,7 @@ class ControlLoop:
         self._last_t = t
         res = self._guard(point, point_ref)
         if res is None:
-            res = self._decide(t, y, y_time, r)
+            res = self._decide(t, y, y_time, r, joints)
         u = np.clip(np.asarray(res.u, dtype=float), self.cfg.u_min, self.cfg.u_max)
         if not np.all(np.isfinite(u)):  # unreachable by construction; a last guard
             u = self.zero
@@ -228,7 +284,7 @@ class ControlLoop:
             return None
         return TickResult(self.zero, "stopped", ERROR, self._tripped + " -> zero command")
 
-    def _decide(self, t, y, y_time, r) -> TickResult:
+    def _decide(self, t, y, y_time, r, joints=None) -> TickResult:
         cfg = self.cfg
         age = math.inf if y_time is None else t - y_time
         if age > cfg.stale_timeout + 1e-6 * cfg.dt:
@@ -240,6 +296,17 @@ class ControlLoop:
         if y.shape != (cfg.p,) or not np.all(np.isfinite(y)):
             self.counts["non_finite"] += 1
             return self._fault("non-finite or incomplete measurement")
+        hold = cfg.hold
+        if hold is not None:
+            q = None if joints is None else np.asarray(joints, dtype=float).reshape(-1)
+            if q is None or q.shape != (cfg.m,) or not np.all(np.isfinite(q[list(hold.inputs)])):
+                self.counts["non_finite"] += 1
+                return self._fault("joint positions of the held joints missing or non-finite")
+            q_held = q[list(hold.inputs)]
+            if self._hold_position is None:
+                self._hold_position = tuple(float(v) for v in q_held)  # latched: first tick
+            self._u_ref = np.zeros(cfg.m)
+            self._u_ref[list(hold.inputs)] = hold.u_ref(q_held, self._hold_position)
         self._y.append(y.copy())
         recovering = self._faulted
         if not self.history_ready:
@@ -266,7 +333,11 @@ class ControlLoop:
         start = time.perf_counter()
         sol, status, error = None, "failed", ""
         try:
-            sol = self.solver.solve(u_ini, y_ini, np.asarray(r, dtype=float))
+            r = np.asarray(r, dtype=float)
+            if self._u_ref is None:
+                sol = self.solver.solve(u_ini, y_ini, r)
+            else:
+                sol = self.solver.solve(u_ini, y_ini, r, u_ref=self._u_ref)
             status = str(sol.status)
         except Exception as exc:  # a solver crash must not stop the commands
             error = f": {type(exc).__name__}: {exc}"
@@ -324,6 +395,11 @@ class ControlLoop:
         if not self._log_points:
             return np.zeros((0, 2)), np.zeros((0, 2))
         return np.array(self._log_points), np.array(self._log_refs)
+
+    @property
+    def hold_position(self) -> tuple[float, ...] | None:
+        """The pose the held joints are pulled to (None before it is latched or no hold)."""
+        return self._hold_position
 
     @property
     def solve_times(self) -> np.ndarray:

@@ -39,7 +39,13 @@ from rclpy.time import Time
 from sensor_msgs.msg import JointState
 
 from deepc_ros.core.channels import JOINT_NAMES, POINT_NAMES, joint_indices
-from deepc_ros.core.control_loop import PAIRINGS, ControlLoop, LoopConfig, check_artifact
+from deepc_ros.core.control_loop import (
+    PAIRINGS,
+    ControlLoop,
+    JointHold,
+    LoopConfig,
+    check_artifact,
+)
 from deepc_ros.core.deepc import DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
 from deepc_ros.core.reference import CircleReference, TimedPath, output_horizon
@@ -57,6 +63,7 @@ NODE_NAME = "deepc_controller"
 REFERENCE_TYPES = ("circle", "topic")
 
 _DOUBLE_ARRAY = Parameter.Type.DOUBLE_ARRAY
+_STRING_ARRAY = Parameter.Type.STRING_ARRAY
 #: (name, default, description). A Parameter.Type default declares a parameter that may stay
 #: unset (read as None). Names of DeePCConfig fields are passed to DeePCConfig unchanged.
 PARAMETERS = (
@@ -87,6 +94,19 @@ PARAMETERS = (
         1.0,
         "shovel-reference distance (m) that stops the loop (zero, ERROR) until re-activated; "
         "0 = off",
+    ),
+    (
+        "hold.joints",
+        _STRING_ARRAY,
+        "redundant joints pulled toward a hold pose through the input cost (4-DOF: telescope, "
+        "shovel); unset: none",
+    ),
+    ("hold.gain", 0.3, "hold: velocity reference per unit of pose error (1/s)"),
+    ("hold.max_rate", 0.1, "hold: largest velocity reference (rad/s, m/s)"),
+    (
+        "hold.position",
+        _DOUBLE_ARRAY,
+        "hold pose, one value per hold joint (unset: their position at activation)",
     ),
     ("reference.type", "circle", "circle (built in) or topic (stamped nav_msgs/Path)"),
     ("reference.center", [5.5, 0.5], "circle centre [x, z] in the cabin frame (m)"),
@@ -137,6 +157,25 @@ def _vector(name: str, values, size: int) -> np.ndarray | None:
     if np.any(np.isnan(a)):
         raise ValueError(f"parameter '{name}' contains NaN")
     return a
+
+
+def _hold(s: dict, joints: list) -> JointHold | None:
+    """The `hold.*` settings as a JointHold (None without hold joints); ValueError naming them."""
+    held = list(s["hold.joints"] or [])
+    if not held:
+        return None
+    bad = [j for j in held if j not in joints]
+    if bad:
+        raise ValueError(f"parameter 'hold.joints': {bad} not in 'joints' {joints}")
+    try:
+        return JointHold(
+            inputs=tuple(joints.index(j) for j in held),
+            gain=float(s["hold.gain"]),
+            max_rate=float(s["hold.max_rate"]),
+            position=None if s["hold.position"] is None else tuple(s["hold.position"]),
+        )
+    except ValueError as exc:
+        raise ValueError(f"parameters 'hold.*': {exc}") from None
 
 
 def _circle(s: dict, **kwargs) -> CircleReference:
@@ -228,6 +267,7 @@ class DeePCController(Node):
             s[name] = _vector(name, s[name], size)
         s["time_limit"] = float(s["time_limit"]) if s["time_limit"] > 0.0 else None
         s["joints"], s["outputs"] = joints, outputs
+        s["hold"] = _hold(s, joints)
         if s["reference.type"] == "circle":  # check now, not at the first tick
             _circle(s)
         return s
@@ -270,9 +310,11 @@ class DeePCController(Node):
                 max_fallback_ticks=s["max_fallback_ticks"],
                 pairing=s["pairing"],
                 max_tracking_error=s["max_tracking_error"] or math.inf,
+                hold=s["hold"],
             )
             loop = ControlLoop(solver, loop_cfg)
             self.settings, self.data, self.solver, self.loop = s, data, solver, loop
+            self._input_joints = list(joint_indices(s["joints"]))
             self._create_entities()
         except Exception as exc:  # any failure: one line naming it, state stays unconfigured
             self._destroy_entities()
@@ -436,7 +478,8 @@ class DeePCController(Node):
                 ref, t, cfg.n, cfg.dt, self.settings["outputs"], y, cfg.horizon_offset
             )
             r_now = ref.points([t])[0]
-        res = self.loop.tick(t, y, y_time, r, point=self._point, point_ref=r_now)
+        q = self._joints[self._input_joints]
+        res = self.loop.tick(t, y, y_time, r, point=self._point, point_ref=r_now, joints=q)
         self._publish_command(res.u, stamp)
         if r is not None:
             outputs = self.settings["outputs"]

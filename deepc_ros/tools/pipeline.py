@@ -67,8 +67,20 @@ _DEEPC_DEFAULTS = {
 #: stage often times out); a looser first stage (3e-4) is worse (0.16-0.76 m).
 SOLVER = "osqp"
 SOLVER_SETTINGS = {"solver": SOLVER, "eps_abs": 1e-4, "eps_rel": 1e-4, "refine_eps": 1e-5}
-#: Per DOF (the same weights so far; 4-DOF tuning is open, see README).
+#: 4-DOF: telescope and shovel move in the null space of the x-z tracking cost and drift out
+#: of the data's range in closed loop (the telescope to its end stop). They are held
+#: (deepc_controller hold.*, control_loop.JointHold: input reference toward the start pose)
+#: with R 100 on them. ROS-free replay, 40 s, collection seeds 0/1/2, c_prec [m]:
+#: R 1 0.059/0.038/0.088; R 100 0.053/0.102/0.034; R 100 + hold 0.050/0.034/0.036.
+HOLD_4DOF = {
+    "R": [1.0, 1.0, 100.0, 100.0],
+    "hold.joints": ["telescope", "shovel"],
+    "hold.gain": 0.3,
+    "hold.max_rate": 0.1,
+}
+#: Per DOF: the same weights, and the 4-DOF hold.
 CONTROLLER_DEFAULTS = {dof: {**_DEEPC_DEFAULTS, **SOLVER_SETTINGS} for dof in (2, 4)}
+CONTROLLER_DEFAULTS[4].update(HOLD_4DOF)
 #: Changes when the scenario has measurement noise (eta > 0): a longer past horizon that
 #: averages the noise (the thesis needed T_ini >= 25 on the real machine), more
 #: regularisation (thesis §5.2.3) and a squared sigma penalty (sigma_norm 'l2', a changed
@@ -573,8 +585,8 @@ class _Recording:
         self.inner = inner
         self.norms = {"sigma": [], "g": []}
 
-    def solve(self, u_ini, y_ini, r):
-        sol = self.inner.solve(u_ini, y_ini, r)
+    def solve(self, u_ini, y_ini, r, **kwargs):
+        sol = self.inner.solve(u_ini, y_ini, r, **kwargs)
         if getattr(sol, "status", "") in GOOD_STATUSES:
             self.norms["sigma"].append(float(np.sum(np.abs(sol.sigma))))
             self.norms["g"].append(float(np.sum(np.abs(sol.g))))
