@@ -3,8 +3,10 @@
 # Doubles keep a decimal point (rclpy refuses 1 for a double parameter); .inf is infinity.
 # t_ini, n, dt, joints (= artifact inputs) and outputs must match the Hankel artifact, or
 # configure fails naming the field. The weights are the thesis's M545 setting (issue 3 sizes:
-# T_ini = N = 25, Q = 1000 I, R = I, lambda_g = 100, lambda_y = 1e5, lambda_u = lambda_a = 10,
-# |u| <= 0.5); a starting point for deepc_tune, not a closed-loop-verified tuning.
+# T_ini = N = 25, Q = 1000 I, lambda_g = 100, lambda_y = 1e5, lambda_u = lambda_a = 10,
+# |u| <= 0.5); a starting point for deepc_tune, not a closed-loop-verified tuning. Not the
+# thesis's: R 100 on telescope and shovel with the hold below (the pipeline's measured 4-DOF
+# setting; without it the redundant joints drift out of the data's range, README).
 deepc_controller:
   ros__parameters:
     autostart: false
@@ -21,7 +23,7 @@ deepc_controller:
     n: 25
     dt: 0.05
     Q: [1000.0]
-    R: [1.0]
+    R: [1.0, 1.0, 100.0, 100.0]
     lambda_g: 100.0
     lambda_y: 100000.0
     sigma_norm: l1     # l1 = thesis (6.3); l2 = lambda_y ||sigma||^2, a changed
@@ -32,6 +34,13 @@ deepc_controller:
     u_min: [-0.5, -0.5, -0.4, -0.8]
     u_max: [0.5, 0.5, 0.4, 0.8]
     time_limit: 0.04   # solver budget per tick [s]; 0.0 = no deadline
+
+    # --- hold of the redundant joints (input cost ||u - u_ref||_R^2, u_ref toward the pose) ---
+    hold:
+      joints: [telescope, shovel]   # remove the block for the thesis's ||u||_R^2
+      gain: 0.3        # [1/s] u_ref = clip(gain * (pose - q), -max_rate, max_rate)
+      max_rate: 0.1    # [rad/s, m/s]
+      # position: [0.8, 0.0]   # hold pose [m, rad]; unset = the pose at activation
 
     # --- safety ---
     stale_timeout: 0.1

@@ -6,6 +6,7 @@ from pathlib import Path
 
 import pytest
 import rclpy
+import yaml
 from rclpy.context import Context
 from rclpy.lifecycle import TransitionCallbackReturn
 
@@ -23,6 +24,20 @@ def test_delay_horizon_covers_the_valve_delay():
     k = tune.delay_horizon()
     assert 10 <= k <= 30 and k % 5 == 0
     assert k * 0.05 >= 0.7  # longer than dead time + lag time constant
+
+
+def test_best_yaml_nests_the_hold_parameters_and_reads_them_back(tmp_path):
+    """4-DOF: best.yaml carries hold.* as a nested block (how rcl reads dotted names)."""
+    params = Scenario(dof=4).controller_params()
+    path = tune.write_best(tmp_path, params, None, {"c_prec": 0.03, "t_solve_avg": 0.02})
+    doc = yaml.safe_load(path.read_text())["deepc_controller"]["ros__parameters"]
+    assert doc["hold"] == {"joints": ["telescope", "shovel"], "gain": 0.3, "max_rate": 0.1}
+    back = tune.load_params_file(path)
+    assert back["hold.joints"] == ["telescope", "shovel"] and back["R"] == [1.0, 1.0, 100.0, 100.0]
+    two = tune.load_params_file(
+        tune.write_best(tmp_path, Scenario().controller_params(), None, {})
+    )
+    assert not any(k.startswith("hold.") for k in two)
 
 
 def test_best_yaml_is_loaded_by_the_controller_params_file(tmp_path):

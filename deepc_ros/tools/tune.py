@@ -39,7 +39,12 @@ BUDGET = 0.05  # s, one control period
 #: included: the controller on the machine then solves as the tuning measured.
 CONTROLLER_KEYS = ("t_ini", "n", "Q", "R", "lambda_g", "lambda_y", "lambda_u", "lambda_a",
                    "u_min", "u_max", "solver", "eps_abs", "eps_rel", "refine_eps",
-                   "sigma_norm")  # fmt: skip
+                   "sigma_norm", "hold.joints", "hold.gain", "hold.max_rate")  # fmt: skip
+
+
+def controller_keys(params: dict) -> dict:
+    """The CONTROLLER_KEYS of `params` that it has (the hold.* keys only where it holds)."""
+    return {k: params[k] for k in CONTROLLER_KEYS if k in params}
 
 
 class _Parser(argparse.ArgumentParser):
@@ -142,7 +147,7 @@ class Evaluator:
 
         sc = self._scenario(params, hr_y)
         cp = sc.controller_params()
-        rec = {"stage": stage, "hr_y": hr_y, "params": {k: cp[k] for k in CONTROLLER_KEYS}}
+        rec = {"stage": stage, "hr_y": hr_y, "params": controller_keys(cp)}
         try:
             art = self.artifact(cp["t_ini"], cp["n"], hr_y)
             res = closed_loop(replace(sc, controller={**sc.controller, "time_limit": 0.9 *
@@ -173,16 +178,18 @@ def _c(rec) -> float:
 def write_best(out: Path, params: dict, artifact: str | None, metrics: dict) -> Path:
     """best.yaml: a deepc_controller parameter file (doubles keep their decimal point)."""
     ros = {}
-    for k in CONTROLLER_KEYS:
-        v = params[k]
+    for k, v in controller_keys(params).items():
         if k in ("t_ini", "n"):
-            ros[k] = int(v)
-        elif isinstance(v, str):
-            ros[k] = v
+            v = int(v)
         elif isinstance(v, (list, tuple, np.ndarray)):
-            ros[k] = [float(x) for x in v]
-        else:
-            ros[k] = float(v)
+            v = [x if isinstance(x, str) else float(x) for x in v]
+        elif not isinstance(v, str):
+            v = float(v)
+        *groups, leaf = k.split(".")  # hold.joints -> hold: {joints: ...}, as rcl reads it
+        node = ros
+        for g in groups:
+            node = node.setdefault(g, {})
+        node[leaf] = v
     if artifact:
         ros["hankel_file"] = str(Path(artifact).resolve())
     path = out / "best.yaml"
@@ -194,9 +201,17 @@ def write_best(out: Path, params: dict, artifact: str | None, metrics: dict) -> 
 
 
 def load_params_file(path) -> dict:
-    """The deepc_controller parameters of a best.yaml."""
+    """The deepc_controller parameters of a best.yaml (nested keys joined: hold.joints)."""
     doc = yaml.safe_load(Path(path).read_text())
-    return dict(doc["deepc_controller"]["ros__parameters"])
+
+    def flat(d, prefix=""):
+        for k, v in d.items():
+            if isinstance(v, dict):
+                yield from flat(v, f"{prefix}{k}.")
+            else:
+                yield f"{prefix}{k}", v
+
+    return dict(flat(doc["deepc_controller"]["ros__parameters"]))
 
 
 def _prepare(args) -> tuple:
@@ -381,7 +396,7 @@ def run_optuna(args) -> dict:
     feasible = [t for t in done if t.user_attrs.get("constraint", [1.0])[0] <= 0] or done
     t = min(feasible, key=lambda t: t.value)
     params = {**sc.controller_params(), **t.params, "n": t.params["t_ini"]}
-    rec = {"params": {k: params[k] for k in CONTROLLER_KEYS}, "metrics": t.user_attrs["metrics"],
+    rec = {"params": controller_keys(params), "metrics": t.user_attrs["metrics"],
            "artifact": t.user_attrs.get("artifact"), "trial": t.number}  # fmt: skip
     write_best(out, rec["params"], rec["artifact"], rec["metrics"])
     trials = [{"number": x.number, "value": x.value, "params": x.params,
