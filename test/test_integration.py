@@ -6,7 +6,8 @@ loaded cores). Bounds (measured values in the README / the lead's report):
 * 2-DOF, circle R = 0.5 m, T = 20 s about (5.5, 0.5) m: c_prec <= 0.05 m, e_max <= 0.15 m
   (the targets), from the sample bag and from a fresh collection; with measurement noise
   eta = 0.02 (c_prec on the true shovel point) only <= NOISE_BOUND;
-* 4-DOF, same circle: c_prec <= C_PREC_4DOF (the target; measured 0.023 m);
+* 4-DOF, same circle: c_prec <= C_PREC_4DOF (the target; measured 0.023 m), from the sample
+  bag and from a fresh collection, where the hold keeps telescope and shovel off their limits;
 * the baselines run through the same node (their ranking is reported, not asserted);
 * lambda_u = lambda_a = 10 put less energy into the 1-2 Hz chassis band than 0 (Fig. 6.2);
 * shovel-angle mismatch (data at 0 deg, tracking at 45 deg, Fig. 6.5): still tracks, within
@@ -21,7 +22,10 @@ import numpy as np
 import pytest
 
 from deepc_ros.bagio import bag_infos
+from deepc_ros.core.channels import JOINT_LIMITS
+from deepc_ros.core.resample import JOINT_STATES
 from deepc_ros.tools import demo
+from deepc_ros.tools.build_hankel import read_bags
 from deepc_ros.tools.pipeline import PipelineError, Scenario, build, closed_loop, run_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -32,6 +36,10 @@ C_PREC_2DOF, E_MAX_2DOF = 0.05, 0.15  # the targets, met on the sample bag's dat
 C_PREC_FRESH, E_MAX_FRESH = C_PREC_2DOF, E_MAX_2DOF
 #: 4-DOF: the target, measured 0.023 m / 0.072 m on the sample bag at the tests' deadline.
 C_PREC_4DOF = 0.10
+#: 4-DOF hold, 20 s of tracking: the telescope keeps this margin [m] from its end stops
+#: (measured 0.16-1.23 m of 0-1.77; without the pull it reaches 0.0 m), the shovel stays this
+#: close [rad] to its start (measured 0.13; 0.26 without the pull, 0.52 with R 1).
+HOLD_MARGIN, HOLD_SHOVEL = 0.05, 0.2
 #: Shovel-angle mismatch: the 2-DOF target (measured 0.020 m at 45 deg, 0.018 m at 0 deg).
 MISMATCH_BOUND = C_PREC_2DOF
 #: eta = 0.02 misses the 0.05 m target so far: measured 0.089 m with the noisy defaults
@@ -203,6 +211,24 @@ def test_sample_bag_4dof_circle(tmp_path):
     res = closed_loop(sc, tmp_path / "h.npz")
     assert res.metrics["c_prec"] <= C_PREC_4DOF, res.metrics
     assert res.u.shape[1] == 4
+
+
+@pytest.mark.slow
+def test_4dof_fresh_collection_holds_the_redundant_joints(tmp_path):
+    """4-DOF from a fresh collection with the pipeline's hold (R 100 and hold.* on telescope
+    and shovel): the target is met, the telescope stays off its end stops and the shovel near
+    its start pose. Without the pull the telescope reaches its end stop (0.0 m) in the same
+    run; with R 1 the shovel also swings to +-0.5 rad (README)."""
+    sc = Scenario(dof=4, duration=20.0, controller=DETERMINISTIC)
+    _, (run,) = run_scenario(sc, tmp_path)
+    assert run.metrics["c_prec"] <= C_PREC_4DOF, run.metrics
+    (series,) = read_bags([tmp_path / "closed_loop"])
+    joints = series[JOINT_STATES]
+    q = np.asarray(joints.values, dtype=float)
+    tel, sho = (q[:, list(joints.names).index(name)] for name in ("telescope", "shovel"))
+    lo, hi = JOINT_LIMITS["telescope"]
+    assert lo + HOLD_MARGIN < tel.min() and tel.max() < hi - HOLD_MARGIN, (tel.min(), tel.max())
+    assert np.max(np.abs(sho - sho[0])) < HOLD_SHOVEL, (sho.min(), sho.max())
 
 
 @pytest.mark.slow
