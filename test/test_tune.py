@@ -110,6 +110,8 @@ def test_optuna_two_workers_share_one_sqlite_study(tmp_path):
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     assert len(done) == 2
     assert len({t.user_attrs["pid"] for t in done}) == 2  # two worker processes
+    # the solve-time budget is an Optuna trial constraint (no deprecated constraints_func)
+    assert all(tune.BUDGET_CONSTRAINT in t.constraints for t in done)
     best = tune.load_params_file(out / "best.yaml")
     assert best["t_ini"] in (15, 20) and best["n"] == best["t_ini"]
     assert Path(best["hankel_file"]).exists()

@@ -42,6 +42,10 @@ CONTROLLER_KEYS = ("t_ini", "n", "Q", "R", "lambda_g", "lambda_y", "lambda_u", "
                    "sigma_norm", "hold.joints", "hold.gain", "hold.max_rate")  # fmt: skip
 
 
+#: Optuna trial constraint: solve time p99 minus the budget [s] (feasible when <= 0).
+BUDGET_CONSTRAINT = "t_solve_p99_over_budget"
+
+
 def controller_keys(params: dict) -> dict:
     """The CONTROLLER_KEYS of `params` that it has (the hold.* keys only where it holds)."""
     return {k: params[k] for k in CONTROLLER_KEYS if k in params}
@@ -351,7 +355,8 @@ def _worker(config: dict, domain: int, n_trials: int) -> None:
         rec = ev(params, sc.hr_y, f"trial {trial.number}")
         m = rec["metrics"]
         t99 = m.get("t_solve_p99", math.inf)
-        trial.set_user_attr("constraint", [float(t99 - args.budget)])
+        # feasible when <= 0 (Optuna >= 5 trial constraints; the workers' TPE sampler uses them)
+        trial.set_constraint(BUDGET_CONSTRAINT, float(min(t99 - args.budget, 1e9)))
         trial.set_user_attr("pid", os.getpid())
         trial.set_user_attr("metrics", {k: v for k, v in m.items() if not isinstance(v, dict)})
         trial.set_user_attr("artifact", rec.get("artifact"))
@@ -369,9 +374,7 @@ def run_optuna(args) -> dict:
 
     sc, bags, out = _prepare(args)
     storage = args.storage or f"sqlite:///{(out / 'optuna.db').resolve()}"
-    sampler = optuna.samplers.TPESampler(
-        seed=args.seed, constraints_func=lambda t: t.user_attrs.get("constraint", [1.0])
-    )
+    sampler = optuna.samplers.TPESampler(seed=args.seed)
     optuna.create_study(study_name=args.study, storage=storage, sampler=sampler,
                         direction="minimize", load_if_exists=True)  # fmt: skip
     config = {**vars(args), "storage": storage, "bags": bags, "out": str(out)}
@@ -393,7 +396,7 @@ def run_optuna(args) -> dict:
     done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
     if not done:
         raise RuntimeError("no optuna trial completed")
-    feasible = [t for t in done if t.user_attrs.get("constraint", [1.0])[0] <= 0] or done
+    feasible = [t for t in done if t.constraints.get(BUDGET_CONSTRAINT, 1.0) <= 0] or done
     t = min(feasible, key=lambda t: t.value)
     params = {**sc.controller_params(), **t.params, "n": t.params["t_ini"]}
     rec = {"params": controller_keys(params), "metrics": t.user_attrs["metrics"],
