@@ -218,8 +218,8 @@ class ARXMPC:
         """
         u_ini, y_ini = np.asarray(u_ini, float), np.asarray(y_ini, float)
         r = np.asarray(r, float).reshape(-1)
-        ur = np.zeros(self.n * self.m) if u_ref is None else np.tile(np.asarray(u_ref, float),
-                                                                        self.n)  # fmt: skip
+        ur = np.zeros((self.n, self.m)) if u_ref is None else np.tile(u_ref, (self.n, 1))
+        ur = np.asarray(ur, float).reshape(-1)
         if self.pairing == "same":
             x0 = self.model.state(y_ini, u_ini)
         else:
@@ -230,10 +230,8 @@ class ARXMPC:
         y_prev = y_ini[-1]
         h = self.Dy @ free
         h[: self.p] += y_prev / self.dt**2
-        q = np.concatenate((
-            2 * self.G.T @ self.Q @ (free - r) - 2 * self._Rb @ ur,
-            np.full(ns, self.lu), np.full(ne, self.la),
-        ))  # fmt: skip
+        q_u = 2 * self.G.T @ self.Q @ (free - r) - 2 * self._Rb @ ur
+        q = np.concatenate((q_u, np.full(ns, self.lu), np.full(ne, self.la)))
         lo, hi = self._bounds(u_ini[-1], h)
         t0 = time.perf_counter()
         self._solver.update(q=q, l=lo, u=hi)
