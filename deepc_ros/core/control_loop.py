@@ -298,15 +298,15 @@ class ControlLoop:
             return self._fault("non-finite or incomplete measurement")
         hold = cfg.hold
         if hold is not None:
+            idx = list(hold.inputs)
             q = None if joints is None else np.asarray(joints, dtype=float).reshape(-1)
-            if q is None or q.shape != (cfg.m,) or not np.all(np.isfinite(q[list(hold.inputs)])):
+            if q is None or q.shape != (cfg.m,) or not np.all(np.isfinite(q[idx])):
                 self.counts["non_finite"] += 1
                 return self._fault("joint positions of the held joints missing or non-finite")
-            q_held = q[list(hold.inputs)]
             if self._hold_position is None:
-                self._hold_position = tuple(float(v) for v in q_held)  # latched: first tick
+                self._hold_position = tuple(float(v) for v in q[idx])  # latched: first tick
             self._u_ref = np.zeros(cfg.m)
-            self._u_ref[list(hold.inputs)] = hold.u_ref(q_held, self._hold_position)
+            self._u_ref[idx] = hold.u_ref(q[idx], self._hold_position)
         self._y.append(y.copy())
         recovering = self._faulted
         if not self.history_ready:
