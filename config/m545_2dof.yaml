@@ -35,6 +35,8 @@ deepc_controller:
     lambda_y: 100000.0 # ||sigma||_1 slack on y_ini (.inf = hard constraint)
     sigma_norm: l1     # l1 = thesis (6.3); l2 = lambda_y ||sigma||^2, a changed
                        # problem for noisy outputs (eta 0.02: lambda_y 3e3, README)
+    g_norm: l1         # l1 = thesis (6.3); l2 = lambda_g ||g||^2 (quadratic regularization,
+                       # a changed problem; README, noise results)
     lambda_u: 10.0     # input slew rate ||du_k||_inf (6.1): smoother commands
     lambda_a: 1.0      # output acceleration ||a_k||_inf (6.2): less 1-2 Hz chassis motion
     u_min: [-0.4]      # joint velocity limits [rad/s]; one value or one per joint

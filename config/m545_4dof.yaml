@@ -28,6 +28,8 @@ deepc_controller:
     lambda_y: 100000.0
     sigma_norm: l1     # l1 = thesis (6.3); l2 = lambda_y ||sigma||^2, a changed
                        # problem for noisy outputs (eta 0.02: lambda_y 3e3, README)
+    g_norm: l1         # l1 = thesis (6.3); l2 = lambda_g ||g||^2 (quadratic regularization,
+                       # a changed problem; README, noise results)
     lambda_u: 10.0
     lambda_a: 10.0
     # boom, dipper [rad/s], telescope [m/s], shovel [rad/s]

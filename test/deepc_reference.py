@@ -40,7 +40,7 @@ def solve_reference(
     for k in range(n - 1):
         prev = y_ini[-1] if k == 0 else y[k - 1]
         cost += cfg.lambda_a * cp.norm_inf((y[k + 1] - 2 * y[k] + prev) / cfg.dt**2)
-    cost += cfg.lambda_g * cp.norm1(g)
+    cost += cfg.lambda_g * (cp.sum_squares(g) if cfg.g_norm == "l2" else cp.norm1(g))
     prob = cp.Problem(cp.Minimize(cost), cons)
     prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
     assert prob.status == cp.OPTIMAL, prob.status

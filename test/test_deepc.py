@@ -27,6 +27,18 @@ CASES = [
     dict(lambda_g=0.3, lambda_y=20.0, lambda_u=0.5, lambda_a=1e-3, ub=1.0, yb=(-0.5, 1.2)),
     # the noise option: lambda_y ||sigma||_2^2 instead of the l1 slack
     dict(lambda_g=0.5, lambda_y=30.0, lambda_u=1.0, lambda_a=1e-3, ub=0.3, sigma_norm="l2"),
+    # the squared g option: lambda_g ||g||_2^2 instead of the l1 regularizer
+    dict(lambda_g=0.5, lambda_y=3.0, lambda_u=1.0, lambda_a=1e-3, ub=0.3, g_norm="l2"),
+    # both squared options together
+    dict(
+        lambda_g=2.0,
+        lambda_y=30.0,
+        lambda_u=0.2,
+        lambda_a=1e-2,
+        ub=0.5,
+        sigma_norm="l2",
+        g_norm="l2",
+    ),
 ]
 
 
@@ -53,6 +65,7 @@ def test_solution_matches_independent_clarabel_formulation(case, seed):
         y_min=None if yb is None else yb[0],
         y_max=None if yb is None else yb[1],
         sigma_norm=c.get("sigma_norm", "l1"),
+        g_norm=c.get("g_norm", "l1"),
     )
     ctrl = DeePC(d, cfg)
     u_ini, y_ini = u[-4:], y[-4:]

@@ -303,3 +303,32 @@ def test_input_reference_is_exact_with_both_solvers(seed):
 def test_unknown_sigma_norm_is_rejected_by_name():
     with pytest.raises(ValueError, match="sigma_norm must be one of l1, l2"):
         DeePCConfig(sigma_norm="l3")
+    with pytest.raises(ValueError, match="g_norm must be one of l1, l2"):
+        DeePCConfig(g_norm="l0")
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_squared_g_option_is_exact_with_both_solvers(seed):
+    """g_norm='l2' (lambda_g ||g||^2, the noise option): dense and OSQP reach the oracle's
+    optimum of that problem; g is dense (every column shares the fit) where the l1
+    regularizer picks few columns, and the two problems differ."""
+    data, u_ini, y_ini, r = _lti_instance(seed)
+    kw = dict(lambda_g=5.0, g_norm="l2")
+    dense = DeePC(data, _config(**kw))
+    ref_cost, ref_u, _, ref_g = solve_reference_of(dense, u_ini, y_ini, r)
+    a = dense.solve(u_ini, y_ini, r)
+    b = DeePC(data, _config(**kw, solver="osqp", eps_abs=1e-7, eps_rel=1e-7)).solve(
+        u_ini, y_ini, r
+    )
+    for sol in (a, b):
+        assert sol.ok, sol.status
+        assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
+        np.testing.assert_allclose(sol.u, ref_u, atol=2e-3)
+    assert a.cost == pytest.approx(
+        dense.cost_of(u_ini, y_ini, r, a.g, a.u, a.y, a.sigma), rel=1e-9
+    )
+    assert abs(a.info["gap"]) <= 1e-6 * a.cost  # the active-set face passed its certificate
+    l1 = DeePC(data, _config(lambda_g=5.0)).solve(u_ini, y_ini, r)
+    assert np.sum(np.abs(a.g) > 1e-6) == a.g.size
+    assert np.sum(np.abs(l1.g) > 1e-6) < a.g.size
+    assert abs(l1.cost - a.cost) > 1e-3 * a.cost

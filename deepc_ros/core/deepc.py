@@ -18,6 +18,9 @@ motion, which the tracking cost does not see, stays inside the data's range.
 problem (not the thesis's), offered as an explicit option for noisy outputs. The l1 slack
 is sparse, so most rows of y_ini are matched exactly and their noise enters the prediction;
 the squared slack spreads a least-squares fit over the whole past window (eta = 0.02, README).
+``g_norm='l2'`` likewise replaces lambda_g ||g||_1 by lambda_g ||g||_2^2 (the quadratic
+regularization of the DeePC literature): every column shares the fit instead of a few being
+picked. Also a changed problem and an explicit option; measured on noisy data in the README.
 
 Two solvers, both exact (``DeePCConfig.solver``):
 
@@ -64,6 +67,8 @@ GOOD_STATUSES = ("solved", "solved_inaccurate")
 SOLVERS = ("dense", "osqp")
 #: Norms of the sigma penalty: 'l1' is (6.3); 'l2' (squared) is the noise option.
 SIGMA_NORMS = ("l1", "l2")
+#: Norms of the g regularizer: the thesis's l1, or squared l2 (a changed problem).
+G_NORMS = ("l1", "l2")
 #: [Up; Yp] counts as full row rank (sigma = 0 always feasible) above this relative
 #: singular value; below it the dense solver does not try the sigma = 0 variant first.
 PENALTY_RANK_TOL = 1e-10
@@ -99,6 +104,8 @@ class DeePCConfig:
     tolerances (qp_dense.CERT_TOL, qp_dense.IPM_TOL) and is deterministic.
     sigma_norm: 'l1' (default, thesis 6.3: lambda_y ||sigma||_1) or 'l2' (lambda_y
     ||sigma||_2^2, a changed problem for noisy outputs, see the module docstring).
+    g_norm: 'l1' (default, thesis: lambda_g ||g||_1) or 'l2' (lambda_g ||g||_2^2, a changed
+    problem, see the module docstring).
     refine_eps: 0 (off) or a tolerance below eps_abs and eps_rel: a call that solved to
     eps_abs/eps_rel (and was not polished) continues from its iterate to refine_eps while the
     time budget lasts, and keeps the refined point only if it meets that tolerance (or 10x it
@@ -129,6 +136,7 @@ class DeePCConfig:
     verbose: bool = False
     solver: str = "dense"
     sigma_norm: str = "l1"
+    g_norm: str = "l1"
 
     def __post_init__(self):
         if int(self.t_ini) != self.t_ini or self.t_ini < 1:
@@ -166,6 +174,8 @@ class DeePCConfig:
             raise ValueError(
                 f"sigma_norm must be one of {', '.join(SIGMA_NORMS)}, got {self.sigma_norm!r}"
             )
+        if self.g_norm not in G_NORMS:
+            raise ValueError(f"g_norm must be one of {', '.join(G_NORMS)}, got {self.g_norm!r}")
 
 
 @dataclass
@@ -377,8 +387,9 @@ class DeePC:
             np.concatenate(lam) if lam else np.zeros(0),
             lo,
             hi,
-            cfg.lambda_g,
+            0.0 if cfg.g_norm == "l2" else cfg.lambda_g,
             blocks=blocks,
+            rho_g=cfg.lambda_g if cfg.g_norm == "l2" else 0.0,
         )
         return dict(qp=qp, ny=ny, b_parts=b_parts, eq_rows=eq_rows, soft_rows=soft_rows)
 
@@ -519,7 +530,8 @@ class DeePC:
         use_sigma = cfg.lambda_y != math.inf
         l2 = cfg.sigma_norm == "l2"
         use_ts = use_sigma and cfg.lambda_y > 0 and not l2  # epigraph of ||sigma||_1
-        use_tg = cfg.lambda_g > 0
+        g2 = cfg.g_norm == "l2"
+        use_tg = cfg.lambda_g > 0 and not g2  # epigraph of ||g||_1
         use_su = cfg.lambda_u > 0
         use_sa = cfg.lambda_a > 0 and n >= 2
         sizes = [
@@ -599,6 +611,8 @@ class DeePC:
         P[self._sl["y"], self._sl["y"]] = sp.kron(sp.eye(n), 2.0 * self.Q)
         if use_sigma and l2:
             P[self._sl["sigma"], self._sl["sigma"]] = 2.0 * cfg.lambda_y * sp.eye(t * p)
+        if g2 and cfg.lambda_g > 0:
+            P[self._sl["g"], self._sl["g"]] = 2.0 * cfg.lambda_g * sp.eye(c)
         P = sp.csc_matrix(P)
         q0 = np.zeros(nx)
         q0[self._sl["tg"]] = cfg.lambda_g
@@ -714,7 +728,8 @@ class DeePC:
             a = (yy[2:] - 2 * yy[1:-1] + yy[:-2]) / cfg.dt**2
             cost += cfg.lambda_a * float(np.abs(a).max(axis=1).sum())
         if cfg.lambda_g > 0:
-            cost += cfg.lambda_g * float(np.abs(g).sum())
+            g = np.asarray(g, dtype=float).ravel()
+            cost += cfg.lambda_g * float(g @ g if cfg.g_norm == "l2" else np.abs(g).sum())
         if cfg.lambda_y != math.inf and cfg.lambda_y > 0 and sigma is not None:
             s = np.asarray(sigma, dtype=float).ravel()
             cost += cfg.lambda_y * float(s @ s if cfg.sigma_norm == "l2" else np.abs(s).sum())

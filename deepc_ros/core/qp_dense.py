@@ -2,7 +2,8 @@
 
 Eliminating u = Uf g, y = Yf g and sigma = Yp g - y_ini leaves a problem in g alone::
 
-    min_g  1/2 w'P w + q'w + const + lam_g ||g||_1 + sum_k lam_k max_{i in k} |A_i w - b_i|
+    min_g  1/2 w'P w + q'w + const + lam_g ||g||_1 + rho_g ||g||^2
+           + sum_k lam_k max_{i in k} |A_i w - b_i|
     s.t.   Z_e g = b0,   lo <= w <= hi,        where w = Z_f g
 
 Z = [Z_e; Z_f] are rows of the Hankel matrix (Z_e: the rows fixed by the past, Up and, for
@@ -87,7 +88,8 @@ class CondensedQP:
 
     Z: (re + rf, c) Hankel rows, the first `re` of them equality rows. P: (rf, rf) PSD.
     A: (na, rf) inf-norm rows, grp: (na,) group of each row (0..ng-1), lam: (ng,) > 0.
-    lo, hi: (rf,) bounds on w (+-inf: none). lam_g >= 0.
+    lo, hi: (rf,) bounds on w (+-inf: none). lam_g >= 0, rho_g >= 0 (the squared-g option,
+    ``DeePCConfig.g_norm = 'l2'``).
     """
 
     def __init__(
@@ -102,6 +104,7 @@ class CondensedQP:
         hi,
         lam_g,
         blocks=None,
+        rho_g=0.0,
     ):
         self.Z = np.ascontiguousarray(Z, dtype=float)
         self.r, self.c = self.Z.shape
@@ -121,6 +124,7 @@ class CondensedQP:
         if np.any(np.bincount(self.grp, minlength=self.ng) == 0):
             raise ValueError("every inf-norm group needs at least one row")
         self.lam_g = float(lam_g)
+        self.rho_g = float(rho_g)
         lo = np.broadcast_to(np.asarray(lo, dtype=float), (self.rf,))
         hi = np.broadcast_to(np.asarray(hi, dtype=float), (self.rf,))
         self.iu = np.flatnonzero(np.isfinite(hi))
@@ -188,6 +192,7 @@ class CondensedQP:
         f = 0.5 * w @ (self.P @ w) + v.q @ w + v.const
         if self.use_g:
             f += self.lam_g * np.abs(g).sum()
+        f += self.rho_g * (g @ g)
         if self.na:
             e = np.abs(self.A @ w - v.b)
             f += self.lam @ _group_max(e, self.grp, self.ng)
@@ -289,7 +294,7 @@ class CondensedQP:
         else:
             atg = bt = None
             Dg = np.zeros(c)
-        Dg = Dg + self.delta
+        Dg = Dg + (self.delta + 2.0 * self.rho_g)
         Oms, T, bq = self._omega(D3, D4, D5, D6)
         Zf, ZeT, A, grp, ng = self.Zf, self.ZeT, self.A, self.grp, self.ng
         ZfT = self.ZfT
@@ -378,12 +383,13 @@ class CondensedQP:
             rG = self._G(g, tg, sk, w) + s - h
             rp = Ze @ g - v.b0
             zg, ztg, zsk = self._GT(z)
-            rd_g = zg + ZfT @ (Pw + v.q) + ZeT @ nu
+            rd_g = zg + ZfT @ (Pw + v.q) + ZeT @ nu + 2.0 * self.rho_g * g
             rd_tg = qtg + ztg
             rd_sk = self.lam + zsk
             mu = s @ z / max(m, 1)
-            pobj = 0.5 * w @ Pw + v.q @ w + qtg @ tg + self.lam @ sk + v.const
-            dobj = -0.5 * w @ Pw - h @ z - v.b0 @ nu + v.const
+            gg = self.rho_g * (g @ g)
+            pobj = 0.5 * w @ Pw + gg + v.q @ w + qtg @ tg + self.lam @ sk + v.const
+            dobj = -0.5 * w @ Pw - gg - h @ z - v.b0 @ nu + v.const
             pres = max(_amax(rG), _amax(rp)) / nrm_h
             dres = max(_amax(rd_g), _amax(rd_tg), _amax(rd_sk)) / nrm_q
             gap = abs(pobj - dobj) / max(1.0, abs(pobj))
@@ -428,6 +434,7 @@ class CondensedQP:
                     dg, dtg, dsk, dnu, ds, dz = d
                     r_g, r_tg, r_sk = self._GT(dz)
                     r_g = r_g + ZfT @ (P @ (Zf @ dg)) + ZeT @ dnu + e_g
+                    r_g += 2.0 * self.rho_g * dg
                     r_tg = r_tg + e_tg
                     r_sk = r_sk + e_sk
                     r_p = Ze @ dg + e_p
@@ -559,6 +566,7 @@ class CondensedQP:
             aw += (self.lam[nz] * sig[r_]) @ A[r_]
         f = ZfS.T @ aw + self.lam_g * sS
         H = ZfS.T @ (self.P @ ZfS)
+        H.flat[:: S.size + 1] += 2.0 * self.rho_g
         C = np.vstack([self.Ze[:, S], E @ ZfS])
         rhs_c = np.concatenate([v.b0, d])
         g_ref = np.zeros(c) if g_ref is None else g_ref
@@ -602,7 +610,7 @@ class CondensedQP:
         theta = A.T @ (z3 - z4)
         theta[self.iu] += z5
         theta[self.il] -= z6
-        vv = -(self.ZfT @ (self.P @ w + v.q + theta) + self.ZeT @ nu)
+        vv = -(self.ZfT @ (self.P @ w + v.q + theta) + self.ZeT @ nu + 2.0 * self.rho_g * g)
         if self.use_g:
             z1 = np.where(a1 & a2, 0.5 * (self.lam_g + vv), np.where(a1, self.lam_g, 0.0))
             z2 = np.where(a1 & a2, 0.5 * (self.lam_g - vv), np.where(a2, self.lam_g, 0.0))
@@ -646,7 +654,8 @@ class CondensedQP:
         obj = self.objective(g, v)
         # dual objective (valid when stationarity holds, which the face enforces)
         w = F["w"]
-        dobj = -0.5 * w @ (self.P @ w) - h @ np.maximum(z, 0.0) - v.b0 @ nu + v.const
+        dobj = -0.5 * w @ (self.P @ w) - self.rho_g * (g @ g)
+        dobj += -h @ np.maximum(z, 0.0) - v.b0 @ nu + v.const
         gap = obj - dobj
         eq = float(np.abs(self.Ze @ g - v.b0).max()) if self.re else 0.0
         eqs = 1.0 + (float(np.abs(v.b0).max()) if self.re else 0.0)

@@ -49,6 +49,7 @@ _DEEPC_DEFAULTS = {
     "lambda_g": 1.0,
     "lambda_y": 1.0e5,
     "sigma_norm": "l1",
+    "g_norm": "l1",
     "lambda_u": 10.0,
     "lambda_a": 1.0,
     "u_min": [-0.4],
