@@ -115,6 +115,18 @@ def test_osqp_formulation_stays_selectable_and_agrees():
     assert abs(osqp.cost - dense.cost) <= 1e-3 * dense.cost
 
 
+def test_osqp_polishes_only_without_a_deadline():
+    """OSQP's polish does not check the time limit (it overran the 45 ms deadline by up to
+    7 ms at 4-DOF), so a time_limit turns it off; without one the solve is polished."""
+    data, u_ini, y_ini, r = _lti_instance(3)  # an instance OSQP's polish succeeds on
+    free = DeePC(data, _config(solver="osqp", max_iter=100000))
+    timed = DeePC(data, _config(solver="osqp", max_iter=100000, time_limit=5.0))
+    a, b = free.solve(u_ini, y_ini, r), timed.solve(u_ini, y_ini, r)
+    assert free._solver.settings.polishing and a.info["polished"]
+    assert not timed._solver.settings.polishing and not b.info["polished"]
+    assert a.ok and b.ok
+
+
 def test_osqp_refinement_continues_a_loose_solve_to_the_tight_tolerance():
     """refine_eps: a solve that met the loose eps goes on from its iterate; the kept point is
     closer to the exact optimum than the loose one, and the loose settings are restored."""

@@ -56,8 +56,9 @@ import scipy.sparse as sp
 from deepc_ros.core.hankel import HankelData
 from deepc_ros.core.qp_dense import CondensedQP, QPResult, QPVectors
 
-#: Seconds of an OSQP call's time budget left unused by the solver itself: polishing, copying
-#: the result out and building the solution happen after OSQP's own time check.
+#: Seconds of an OSQP call's time budget left unused by the solver itself: copying the result
+#: out and building the solution happen after OSQP's own time check (polishing, which would
+#: too, is off under a deadline).
 DEADLINE_RESERVE = 0.002
 STATUSES = ("solved", "solved_inaccurate", "time_limit", "infeasible", "failed")
 #: The statuses whose plan may be used: a (possibly inaccurate) optimum.
@@ -102,6 +103,8 @@ class DeePCConfig:
     solver: 'dense' (default) or 'osqp' (see the module docstring). max_iter, eps_abs,
     eps_rel, polish, warm_start and refine_eps configure OSQP only; the dense solver has fixed
     tolerances (qp_dense.CERT_TOL, qp_dense.IPM_TOL) and is deterministic.
+    polish: OSQP's solution polishing, applied only without a time_limit: it does not check
+    the deadline (it overran the pipeline's 45 ms by up to 7 ms at 4-DOF).
     sigma_norm: 'l1' (default, thesis 6.3: lambda_y ||sigma||_1) or 'l2' (lambda_y
     ||sigma||_2^2, a changed problem for noisy outputs, see the module docstring).
     g_norm: 'l1' (default, thesis: lambda_g ||g||_1) or 'l2' (lambda_g ||g||_2^2, a changed
@@ -524,6 +527,14 @@ class DeePC:
             info=info,
         )
 
+    @property
+    def _polishes(self) -> bool:
+        """OSQP polishes only calls without a deadline: its polish (a factorization of the
+        active set's KKT system) does not check the time limit, and under the pipeline's
+        45 ms deadline at 4-DOF it ran solves up to 7 ms past it (refine_eps is the
+        deadline-safe way to a tight point)."""
+        return bool(self.config.polish) and not self.config.time_limit
+
     def _build(self):
         cfg, d = self.config, self.data
         m, p, n, t, c = self.m, self.p, cfg.n, cfg.t_ini, d.columns
@@ -625,7 +636,7 @@ class DeePC:
             eps_abs=cfg.eps_abs,
             eps_rel=cfg.eps_rel,
             max_iter=int(cfg.max_iter),
-            polishing=cfg.polish,
+            polishing=self._polishes,
             polish_refine_iter=10,
             warm_starting=cfg.warm_start,
             adaptive_rho_interval=25,  # iteration-based, so results are deterministic
@@ -749,6 +760,7 @@ class DeePC:
             "dual_res": float(res.info.dual_res),
             "rho": float(res.info.rho_estimate),
             "polished": int(res.info.status_polish) == 1,
+            "rho_updates": int(res.info.rho_updates),
         }
 
     def _time_left(self, t0: float) -> float | None:
