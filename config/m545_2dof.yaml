@@ -46,10 +46,11 @@ deepc_controller:
     time_limit: 0.045  # solver budget per tick [s] (of the 50 ms period); 0.0 = no deadline
     # Solver (other DeePCConfig fields keep their package defaults unless set). osqp = the
     # sparse ADMM formulation: solves to eps 1e-4, then refines towards refine_eps in the time
-    # left (so it uses most of time_limit; 0.0 = off). dense = the exact interior-point +
-    # certified active-set solver (the node's default; 40-60 ms on this data, so it times out
-    # on 2-core machines: with this file's earlier weights, T_ini 20, lambda_g 30, lambda_a 10,
-    # at 40 ms the sample bag gave c_prec 0.56 m dense, 0.33 m osqp).
+    # left (so it uses most of time_limit; 0.0 = off); OSQP's polish (polish: true) is skipped
+    # while time_limit is set, since it does not check the deadline. dense = the exact
+    # interior-point + certified active-set solver (the node's default; 40-60 ms on this data,
+    # so it times out on 2-core machines: with this file's earlier weights, T_ini 20, lambda_g
+    # 30, lambda_a 10, at 40 ms the sample bag gave c_prec 0.56 m dense, 0.33 m osqp).
     solver: osqp
     eps_abs: 1.0e-4
     eps_rel: 1.0e-4
