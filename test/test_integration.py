@@ -142,6 +142,19 @@ def test_with_noise_the_window_choice_is_scored_on_the_smoothed_outputs(tmp_path
         assert (data.meta["smooth_outputs_hz"] is not None) == smoothed
 
 
+def test_demo_warns_before_running_a_scenario_its_settings_do_not_handle(tmp_path, capsys):
+    """4-DOF with noise diverges with the pipeline's settings (README): the demo says so first
+    (here it then stops at the foreign --out directory); other scenarios get no warning."""
+    (tmp_path / "keep.txt").write_text("mine")
+    assert demo.main(["--dof", "4", "--noise", "0.02", "--out", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.splitlines()
+    assert err[0].startswith("deepc_demo: warning: 4-DOF with measurement noise")
+    assert "not a deepc_demo output" in err[1]
+    for args in (["--dof", "2", "--noise", "0.02"], ["--dof", "4"]):
+        assert demo.main([*args, "--out", str(tmp_path)]) == 1
+        assert "warning" not in capsys.readouterr().err
+
+
 def test_demo_refuses_to_overwrite_a_foreign_directory(tmp_path, capsys):
     (tmp_path / "keep.txt").write_text("mine")
     assert demo.main(["--out", str(tmp_path)]) == 1

@@ -26,7 +26,14 @@ import numpy as np
 from deepc_ros.core.deepc import SOLVERS
 from deepc_ros.core.metrics import CRITICAL_BAND
 from deepc_ros.sim.m545 import RECOMMENDED_CIRCLE
-from deepc_ros.tools.pipeline import SOLVER, PipelineError, Scenario, run_scenario, validate
+from deepc_ros.tools.pipeline import (
+    SOLVER,
+    PipelineError,
+    Scenario,
+    caveat,
+    run_scenario,
+    validate,
+)
 
 PROG = "deepc_demo"
 BUDGET = 0.05  # s, one control period
@@ -225,6 +232,8 @@ def main(argv=None) -> int:
     progress = _progress_factory(True)
     try:
         validate(sc)
+        if caveat(sc):
+            print(f"{PROG}: warning: {caveat(sc)}", file=sys.stderr)
         if out.exists():
             if not (out / "metrics.json").exists() and any(out.iterdir()):
                 raise PipelineError(f"--out {out} exists and is not a deepc_demo output")

@@ -171,6 +171,16 @@ class Scenario:
         )
 
 
+def caveat(sc: Scenario) -> str | None:
+    """A warning for a valid scenario the pipeline's settings are known not to handle."""
+    if sc.dof == 4 and sc.noise > 0:
+        return (
+            "4-DOF with measurement noise is not solved by these settings (at eta 0.02 the "
+            "loop diverges and the 1 m tracking-error guard stops it; README, 4-DOF results)"
+        )
+    return None
+
+
 def validate(sc: Scenario) -> None:
     """PipelineError naming the first bad setting (reachability of the circle included)."""
     if sc.dof not in (2, 4):
