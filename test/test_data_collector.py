@@ -206,6 +206,15 @@ def test_bad_output_exits_with_one_line(tmp_path, spawn, problem):
     assert "Traceback" not in err
 
 
+def test_excitation_ring_out_of_reach_fails_before_anything_is_recorded(tmp_path):
+    """pipeline.collect retries a ring out of reach with a smaller one at the same path: the
+    failed attempt must leave no bag there (it did, and the retry failed on 'exists')."""
+    out = tmp_path / "bag"
+    with pytest.raises(ValueError, match="out of reach"):
+        record_excitation(out, dof=4, duration=5.0, cover=((5.5, 0.5), 1.28))
+    assert not out.exists()
+
+
 @pytest.mark.parametrize("dof", [2, 4])
 def test_simulated_excitation_bag(tmp_path, dof):
     """m545_sim + excitation + data_collector on sim time: the bag a user would record."""

@@ -109,6 +109,9 @@ def record_excitation(
         raise ValueError(f"dof must be 2 or 4, got {dof}")
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     wall_timeout = wall_timeout if wall_timeout is not None else 120.0 + 10.0 * duration
+    # before anything is recorded: a ring out of reach is a ValueError callers retry on with
+    # a smaller ring (pipeline.collect), which must not find a half-written bag at out_dir
+    covering = cover_excitation(cover[0], cover[1], dof) if cover is not None else {}
     ctx = Context()
     rclpy.init(context=ctx, args=[])
     nodes = []
@@ -152,7 +155,6 @@ def record_excitation(
             executor.spin_once(timeout_sec=0.05)
             if time.monotonic() > deadline:
                 raise RuntimeError("data_collector did not connect to m545_sim within 10 s")
-        covering = cover_excitation(cover[0], cover[1], dof) if cover is not None else {}
         excitation = ExcitationNode(
             context=ctx,
             parameter_overrides=_params(
