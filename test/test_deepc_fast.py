@@ -258,12 +258,9 @@ def test_after_the_shortcut_gave_up_the_soft_problem_is_solved_directly(monkeypa
     assert sol.info["shortcut"] == "tried" and ctrl._penalty_skip == dm.PENALTY_RETRY
 
 
-@pytest.mark.parametrize("seed", range(3))
-def test_squared_sigma_option_is_exact_with_both_solvers(seed):
-    """sigma_norm='l2' (lambda_y ||sigma||^2, the noise option): dense and OSQP reach the
-    oracle's optimum of that problem, and it is a different problem from the l1 one."""
-    data, u_ini, y_ini, r = _lti_instance(seed)
-    kw = dict(lambda_y=30.0, sigma_norm="l2")
+def _both_solvers_reach_the_oracle(data, u_ini, y_ini, r, **kw):
+    """(dense controller, its solution) after checking that the dense and the OSQP (tight
+    eps) solutions of the problem configured by kw reach the CVXPY/Clarabel optimum."""
     dense = DeePC(data, _config(**kw))
     ref_cost, ref_u, _, _ = solve_reference_of(dense, u_ini, y_ini, r)
     a = dense.solve(u_ini, y_ini, r)
@@ -274,6 +271,15 @@ def test_squared_sigma_option_is_exact_with_both_solvers(seed):
         assert sol.ok, sol.status
         assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
         np.testing.assert_allclose(sol.u, ref_u, atol=2e-3)
+    return dense, a
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_squared_sigma_option_is_exact_with_both_solvers(seed):
+    """sigma_norm='l2' (lambda_y ||sigma||^2, the noise option): dense and OSQP reach the
+    oracle's optimum of that problem, and it is a different problem from the l1 one."""
+    data, u_ini, y_ini, r = _lti_instance(seed)
+    _, a = _both_solvers_reach_the_oracle(data, u_ini, y_ini, r, lambda_y=30.0, sigma_norm="l2")
     assert a.info["route"] == "soft"  # no exact-penalty shortcut for a squared slack
     # a least-squares slack: every row of the past carries some of the misfit
     assert np.all(np.abs(a.sigma) > 1e-6)
@@ -325,17 +331,7 @@ def test_squared_g_option_is_exact_with_both_solvers(seed):
     optimum of that problem; g is dense (every column shares the fit) where the l1
     regularizer picks few columns, and the two problems differ."""
     data, u_ini, y_ini, r = _lti_instance(seed)
-    kw = dict(lambda_g=5.0, g_norm="l2")
-    dense = DeePC(data, _config(**kw))
-    ref_cost, ref_u, _, ref_g = solve_reference_of(dense, u_ini, y_ini, r)
-    a = dense.solve(u_ini, y_ini, r)
-    b = DeePC(data, _config(**kw, solver="osqp", eps_abs=1e-7, eps_rel=1e-7)).solve(
-        u_ini, y_ini, r
-    )
-    for sol in (a, b):
-        assert sol.ok, sol.status
-        assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
-        np.testing.assert_allclose(sol.u, ref_u, atol=2e-3)
+    dense, a = _both_solvers_reach_the_oracle(data, u_ini, y_ini, r, lambda_g=5.0, g_norm="l2")
     assert a.cost == pytest.approx(
         dense.cost_of(u_ini, y_ini, r, a.g, a.u, a.y, a.sigma), rel=1e-9
     )
