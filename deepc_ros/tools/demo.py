@@ -232,8 +232,8 @@ def main(argv=None) -> int:
     progress = _progress_factory(True)
     try:
         validate(sc)
-        if caveat(sc):
-            print(f"{PROG}: warning: {caveat(sc)}", file=sys.stderr)
+        if warning := caveat(sc):
+            print(f"{PROG}: warning: {warning}", file=sys.stderr)
         if out.exists():
             if not (out / "metrics.json").exists() and any(out.iterdir()):
                 raise PipelineError(f"--out {out} exists and is not a deepc_demo output")
