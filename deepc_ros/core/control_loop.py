@@ -300,13 +300,14 @@ class ControlLoop:
         if hold is not None:
             idx = list(hold.inputs)
             q = None if joints is None else np.asarray(joints, dtype=float).reshape(-1)
-            if q is None or q.shape != (cfg.m,) or not np.all(np.isfinite(q[idx])):
+            q_held = None if q is None or q.shape != (cfg.m,) else q[idx]
+            if q_held is None or not np.all(np.isfinite(q_held)):
                 self.counts["non_finite"] += 1
                 return self._fault("joint positions of the held joints missing or non-finite")
             if self._hold_position is None:
-                self._hold_position = tuple(float(v) for v in q[idx])  # latched: first tick
+                self._hold_position = tuple(float(v) for v in q_held)  # latched: first tick
             self._u_ref = np.zeros(cfg.m)
-            self._u_ref[idx] = hold.u_ref(q[idx], self._hold_position)
+            self._u_ref[idx] = hold.u_ref(q_held, self._hold_position)
         self._y.append(y.copy())
         recovering = self._faulted
         if not self.history_ready:
