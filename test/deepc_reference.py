@@ -21,6 +21,7 @@ def solve_reference(
         data.Yf @ g == cp.vec(y, order="C"),
     ]
     cost = 0
+    rate = cp.sum_squares if cfg.rate_norm == "l2" else cp.norm_inf
     if cfg.lambda_y == math.inf:
         cons.append(data.Yp @ g == y_ini.reshape(-1))
     else:
@@ -31,7 +32,7 @@ def solve_reference(
     for k in range(n):
         cost += cp.quad_form(y[k] - r[k], Q) + cp.quad_form(u[k] - u_ref[k], R)
         du = u[k] - (u_ini[-1] if k == 0 else u[k - 1])
-        cost += cfg.lambda_u * cp.norm_inf(du)
+        cost += cfg.lambda_u * rate(du)
         cons += [u[k] >= u_min, u[k] <= u_max]
         if y_min is not None:
             cons += [y[k] >= y_min]
@@ -39,7 +40,8 @@ def solve_reference(
             cons += [y[k] <= y_max]
     for k in range(n - 1):
         prev = y_ini[-1] if k == 0 else y[k - 1]
-        cost += cfg.lambda_a * cp.norm_inf((y[k + 1] - 2 * y[k] + prev) / cfg.dt**2)
+        d2 = y[k + 1] - 2 * y[k] + prev  # dt^2 a_k, scaled after the norm (Clarabel: accurate)
+        cost += cfg.lambda_a * rate(d2) / cfg.dt ** (4 if cfg.rate_norm == "l2" else 2)
     cost += cfg.lambda_g * (cp.sum_squares(g) if cfg.g_norm == "l2" else cp.norm1(g))
     prob = cp.Problem(cp.Minimize(cost), cons)
     prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)

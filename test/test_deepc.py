@@ -39,6 +39,30 @@ CASES = [
         sigma_norm="l2",
         g_norm="l2",
     ),
+    # squared rate terms (lambda_u ||du_k||^2, lambda_a ||a_k||^2) with the l1 terms: the IPM
+    dict(lambda_g=0.5, lambda_y=3.0, lambda_u=5.0, lambda_a=1e-4, ub=0.3, rate_norm="l2"),
+    # every term squared: the quadratic active-set solver, also with output bounds
+    dict(
+        lambda_g=0.5,
+        lambda_y=30.0,
+        lambda_u=5.0,
+        lambda_a=1e-3,
+        ub=0.3,
+        sigma_norm="l2",
+        g_norm="l2",
+        rate_norm="l2",
+    ),
+    dict(
+        lambda_g=0.5,
+        lambda_y=30.0,
+        lambda_u=5.0,
+        lambda_a=1e-3,
+        ub=0.3,
+        yb=(-0.5, 1.2),
+        sigma_norm="l2",
+        g_norm="l2",
+        rate_norm="l2",
+    ),
 ]
 
 
@@ -66,12 +90,15 @@ def test_solution_matches_independent_clarabel_formulation(case, seed):
         y_max=None if yb is None else yb[1],
         sigma_norm=c.get("sigma_norm", "l1"),
         g_norm=c.get("g_norm", "l1"),
+        rate_norm=c.get("rate_norm", "inf"),
     )
     ctrl = DeePC(d, cfg)
     u_ini, y_ini = u[-4:], y[-4:]
     r = np.tile(rng.uniform(1.0, 2.0, size=2), (6, 1))
     sol = ctrl.solve(u_ini, y_ini, r)
     assert sol.status == "solved"
+    quadratic = {c.get(k) for k in ("sigma_norm", "g_norm", "rate_norm")} == {"l2"}
+    assert (sol.info.get("quadratic") == "solved") == quadratic  # the active-set solver
     assert sol.u.shape == (6, 2) and sol.y.shape == (6, 2) and sol.sigma.shape == (4, 2)
     assert sol.g.shape == (d.columns,) and sol.solve_time > 0
     ref_cost, ref_u, ref_y, ref_g = solve_reference_of(

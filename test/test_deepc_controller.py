@@ -479,6 +479,7 @@ def assert_safe(rig, n_min):
         ({"reference.radius": -1.0}, "radius"),
         ({"stale_timeout": 0.01}, "'stale_timeout'"),
         ({"g_norm": "l0"}, "g_norm must be one of l1, l2"),
+        ({"rate_norm": "l1"}, "rate_norm must be one of inf, l2"),
         ({"hold.joints": ["telescope"]}, "'hold.joints': ['telescope'] not in 'joints'"),
         ({"hold.joints": ["dipper"], "hold.gain": -1.0}, "'hold.*': hold gain must be >= 0"),
         (

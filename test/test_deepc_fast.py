@@ -323,6 +323,24 @@ def test_unknown_sigma_norm_is_rejected_by_name():
         DeePCConfig(sigma_norm="l3")
     with pytest.raises(ValueError, match="g_norm must be one of l1, l2"):
         DeePCConfig(g_norm="l0")
+    with pytest.raises(ValueError, match="rate_norm must be one of inf, l2"):
+        DeePCConfig(rate_norm="l1")
+
+
+@pytest.mark.parametrize("seed", range(2))
+def test_squared_rates_option_is_exact_with_both_solvers(seed):
+    """rate_norm='l2' (lambda_u ||du_k||^2, lambda_a ||a_k||^2 instead of the inf-norms):
+    dense and OSQP reach the oracle's optimum of that problem, which differs from (6.3)'s;
+    with the l1 terms still present it goes to the interior point method."""
+    data, u_ini, y_ini, r = _lti_instance(seed)
+    kw = dict(lambda_u=5.0, lambda_a=1e-4)
+    dense, a = _both_solvers_reach_the_oracle(data, u_ini, y_ini, r, rate_norm="l2", **kw)
+    assert "quadratic" not in a.info and a.iterations > 0
+    assert a.cost == pytest.approx(
+        dense.cost_of(u_ini, y_ini, r, a.g, a.u, a.y, a.sigma), rel=1e-9
+    )
+    inf = DeePC(data, _config(**kw)).solve(u_ini, y_ini, r)
+    assert abs(inf.cost - a.cost) > 1e-3 * a.cost
 
 
 @pytest.mark.parametrize("seed", range(2))

@@ -21,6 +21,10 @@ the squared slack spreads a least-squares fit over the whole past window (eta = 
 ``g_norm='l2'`` likewise replaces lambda_g ||g||_1 by lambda_g ||g||_2^2 (the quadratic
 regularization of the DeePC literature): every column shares the fit instead of a few being
 picked. Also a changed problem and an explicit option; measured on noisy data in the README.
+``rate_norm='l2'`` squares the rate terms: lambda_u ||du_k||_2^2 and lambda_a ||a_k||_2^2
+per step instead of the inf-norms (a changed problem, an explicit option). With all three
+options 'l2' and lambda_g > 0 every term is quadratic and only the input box remains, which
+the dense solver solves exactly in about a millisecond at 4-DOF (``qp_quadratic``).
 
 Two solvers, both exact (``DeePCConfig.solver``):
 
@@ -34,6 +38,10 @@ Two solvers, both exact (``DeePCConfig.solver``):
   problem often stalls at a relative gap of 1e-4; otherwise the soft problem is solved.
   In a closed loop the next call starts from the last accepted set of freed sigma rows, and
   after the shortcut gave up it is skipped for PENALTY_RETRY calls (ill-conditioned data).
+  When every term is quadratic (above) the problem goes to ``qp_quadratic.QuadraticQP``
+  instead, a primal active-set method on precomputed factorizations, warm-started from the
+  previous step's shifted active set and certified by a KKT check; the interior point
+  method remains its fallback (``info["quadratic"]``: 'solved' or 'fell_back').
 * ``'osqp'``: the straightforward sparse formulation (variables g, u, y, sigma and epigraph
   variables t_g >= |g|, t_s >= |sigma|, s_k >= |du_k|_inf, e_k >= |a_k|_inf with the a-rows
   scaled by dt^2), built once; each call updates only q, l, u and warm-starts from the
@@ -55,6 +63,7 @@ import scipy.sparse as sp
 
 from deepc_ros.core.hankel import HankelData
 from deepc_ros.core.qp_dense import CondensedQP, QPResult, QPVectors
+from deepc_ros.core.qp_quadratic import QuadraticQP
 
 #: Seconds of an OSQP call's time budget left unused by the solver itself: copying the result
 #: out and building the solution happen after OSQP's own time check (polishing, which would
@@ -70,6 +79,9 @@ SOLVERS = ("dense", "osqp")
 SIGMA_NORMS = ("l1", "l2")
 #: Norms of the g regularizer: the thesis's l1, or squared l2 (a changed problem).
 G_NORMS = ("l1", "l2")
+#: Norms of the rate terms (input steps du_k, output accelerations a_k): the thesis's inf-norm
+#: per step, or the squared 2-norm per step (a changed problem).
+RATE_NORMS = ("inf", "l2")
 #: [Up; Yp] counts as full row rank (sigma = 0 always feasible) above this relative
 #: singular value; below it the dense solver does not try the sigma = 0 variant first.
 PENALTY_RANK_TOL = 1e-10
@@ -109,6 +121,10 @@ class DeePCConfig:
     ||sigma||_2^2, a changed problem for noisy outputs, see the module docstring).
     g_norm: 'l1' (default, thesis: lambda_g ||g||_1) or 'l2' (lambda_g ||g||_2^2, a changed
     problem, see the module docstring).
+    rate_norm: 'inf' (default, thesis: lambda_u ||du_k||_inf, lambda_a ||a_k||_inf) or 'l2'
+    (lambda_u ||du_k||_2^2, lambda_a ||a_k||_2^2, a changed problem). With all three norms
+    'l2' and lambda_g > 0 the dense solver solves the problem exactly in well under a
+    millisecond (``qp_quadratic``; module docstring).
     refine_eps: 0 (off) or a tolerance below eps_abs and eps_rel: a call that solved to
     eps_abs/eps_rel (and was not polished) continues from its iterate to refine_eps while the
     time budget lasts, and keeps the refined point only if it meets that tolerance (or 10x it
@@ -140,6 +156,7 @@ class DeePCConfig:
     solver: str = "dense"
     sigma_norm: str = "l1"
     g_norm: str = "l1"
+    rate_norm: str = "inf"
 
     def __post_init__(self):
         if int(self.t_ini) != self.t_ini or self.t_ini < 1:
@@ -179,6 +196,10 @@ class DeePCConfig:
             )
         if self.g_norm not in G_NORMS:
             raise ValueError(f"g_norm must be one of {', '.join(G_NORMS)}, got {self.g_norm!r}")
+        if self.rate_norm not in RATE_NORMS:
+            raise ValueError(
+                f"rate_norm must be one of {', '.join(RATE_NORMS)}, got {self.rate_norm!r}"
+            )
 
 
 @dataclass
@@ -237,12 +258,26 @@ def _bound(b, dim: int, name: str, default: float) -> np.ndarray:
     return a
 
 
-def _solve_until(qp: CondensedQP, v: QPVectors, deadline) -> QPResult:
-    """qp.solve with the time left until `deadline` (None: none); 'time_limit' if none left."""
-    left = None if deadline is None else deadline - time.perf_counter()
-    if left is not None and left <= 0:
-        return QPResult(np.zeros(qp.c), math.inf, "time_limit", 0, 0, math.inf)
-    return qp.solve(v, time_limit=left)
+def _solve_until(var: dict, v: QPVectors, deadline) -> QPResult:
+    """Solve a condensed variant with the time left until `deadline` (None: none).
+
+    The all-quadratic active-set solver first when the variant has one; the interior point
+    method of qp_dense if it did not end (info["quadratic"] says so). 'time_limit' if no
+    time is left.
+    """
+    qp, fast = var["qp"], var.get("fast")
+    out = None
+    for solver in (fast, qp):
+        left = None if deadline is None else deadline - time.perf_counter()
+        if left is not None and left <= 0:
+            return QPResult(np.zeros(qp.c), math.inf, "time_limit", 0, 0, math.inf)
+        if solver is not None:
+            out = solver.solve(v, time_limit=left)
+            if out is not None:
+                break
+    if fast is not None:
+        out.info["quadratic"] = "solved" if out.info.get("method") else "fell_back"
+    return out
 
 
 class DeePC:
@@ -274,12 +309,38 @@ class DeePC:
             raise ValueError("y_min must be <= y_max for every output")
         self._has_y_bounds = bool(np.any(np.isfinite(self.y_min) | np.isfinite(self.y_max)))
         self._prev = None  # previous solution (OSQP: primal/dual; dense: active set)
+        self._rates = self._rate_operators() if cfg.rate_norm == "l2" else None
         if cfg.solver == "osqp":
             self._build()
         else:
             self._build_dense()
 
     # --- problem construction ------------------------------------------------------------
+    def _rate_operators(self) -> dict:
+        """The squared rate terms (rate_norm 'l2') as quadratics in u and y.
+
+        lambda_u sum_k ||du_k||^2 = lambda_u ||Du u - e_u||^2 and lambda_a sum_k ||a_k||^2 =
+        (lambda_a / dt^4) ||Da y - e_a||^2, with the offsets e_u, e_a from u_ini[-1] and
+        y_ini[-1] (``_rate_linear``). Returns the operators, weights and Hessian blocks.
+        """
+        cfg, n, m, p = self.config, self.config.n, self.m, self.p
+        Du = np.kron(np.eye(n) - np.eye(n, k=-1), np.eye(m))
+        D2 = (np.eye(n, k=-1) - 2.0 * np.eye(n) + np.eye(n, k=1))[: n - 1]
+        Da = np.kron(D2, np.eye(p))
+        wu, wa = cfg.lambda_u, cfg.lambda_a / cfg.dt**4 if n >= 2 else 0.0
+        return dict(Du=Du, Da=Da, wu=wu, wa=wa, Puu=2.0 * wu * Du.T @ Du, Pyy=2.0 * wa * Da.T @ Da)
+
+    def _rate_linear(self, u_ini, y_ini):
+        """(q_u, q_y, const) of the squared rate terms for this call's u_ini[-1], y_ini[-1]."""
+        rt, m, p = self._rates, self.m, self.p
+        e_u = np.zeros(rt["Du"].shape[0])
+        e_u[:m] = u_ini[-1]
+        e_a = np.zeros(rt["Da"].shape[0])
+        e_a[:p] = -y_ini[-1]
+        q_u = -2.0 * rt["wu"] * (rt["Du"].T @ e_u)
+        q_y = -2.0 * rt["wa"] * (rt["Da"].T @ e_a)
+        return q_u, q_y, float(rt["wu"] * (e_u @ e_u) + rt["wa"] * (e_a @ e_a))
+
     def _build_dense(self):
         """The condensed problem(s) in g (qp_dense).
 
@@ -358,7 +419,10 @@ class DeePC:
             lam.append(np.full(ny, cfg.lambda_y))
             ng += ny
             b_parts.append(("sigma", ny))
-        if cfg.lambda_u > 0:  # lambda_u ||u_k - u_{k-1}||_inf
+        if self._rates is not None:  # squared rates: quadratic in u and y
+            P[iu, iu] += self._rates["Puu"]
+            P[iy, iy] += self._rates["Pyy"]
+        if cfg.lambda_u > 0 and self._rates is None:  # lambda_u ||u_k - u_{k-1}||_inf
             Du = np.kron(np.eye(n) - np.eye(n, k=-1), np.eye(m))
             Au = np.zeros((nu_, rf))
             Au[:, iu] = Du
@@ -367,7 +431,7 @@ class DeePC:
             lam.append(np.full(n, cfg.lambda_u))
             ng += n
             b_parts.append(("du", nu_))
-        if cfg.lambda_a > 0 and n >= 2:  # lambda_a ||a_k||_inf, a in units of y / dt^2
+        if cfg.lambda_a > 0 and n >= 2 and self._rates is None:  # lambda_a ||a_k||_inf
             D2 = (np.eye(n, k=-1) - 2.0 * np.eye(n) + np.eye(n, k=1))[: n - 1]
             Aa = np.zeros(((n - 1) * p, rf))
             Aa[:, iy] = np.kron(D2, np.eye(p))
@@ -394,7 +458,16 @@ class DeePC:
             blocks=blocks,
             rho_g=cfg.lambda_g if cfg.g_norm == "l2" else 0.0,
         )
-        return dict(qp=qp, ny=ny, b_parts=b_parts, eq_rows=eq_rows, soft_rows=soft_rows)
+        fast = None
+        if not A_rows and qp.rho_g > 0 and not qp.use_g:  # every term quadratic
+            shift = np.arange(rf)  # receding horizon: row k inherits row k + 1's state
+            for blk, width in ((iu, m), (iy, p)):
+                shift[blk.start : blk.stop - width] += width
+            try:
+                fast = QuadraticQP(Z, re, P, lo, hi, qp.rho_g, w_shift=shift)
+            except ValueError:
+                fast = None  # data not fit for it (e.g. rank deficient): the IPM copes
+        return dict(qp=qp, fast=fast, ny=ny, b_parts=b_parts, eq_rows=eq_rows, soft_rows=soft_rows)
 
     @property
     def _qp(self) -> CondensedQP:
@@ -411,6 +484,11 @@ class DeePC:
         if u_ref is not None:  # ||u_k - u_ref,k||_R^2
             q[ny : ny + n * m] = -2.0 * (u_ref @ self.R).reshape(-1)
             const += float(np.einsum("ki,ij,kj->", u_ref, self.R, u_ref))
+        if self._rates is not None:
+            q_u, q_y, c_r = self._rate_linear(u_ini, y_ini)
+            q[ny : ny + n * m] += q_u
+            q[ny + n * m :] += q_y
+            const += c_r
         if ny and self.config.sigma_norm == "l2":  # lambda_y ||Yp_J g - y_J||^2
             y_soft = y_ini.reshape(-1)[var["soft_rows"]]
             q[:ny] = -2.0 * self.config.lambda_y * y_soft
@@ -450,7 +528,7 @@ class DeePC:
         for _ in range(PENALTY_ROUNDS):
             var = self._variant(J)
             v = self._dense_vectors(u_ini, y_ini, r, var, u_ref)
-            res = _solve_until(var["qp"], v, deadline)
+            res = _solve_until(var, v, deadline)
             if res.status == "time_limit":
                 return res, v, var, "time_limit"
             nu = None if res.nu is None else res.nu[cfg.t_ini * self.m :]
@@ -481,7 +559,7 @@ class DeePC:
         if res is None:
             var = self._dense
             v = self._dense_vectors(u_ini, y_ini, r, None, u_ref)
-            res = _solve_until(var["qp"], v, deadline)
+            res = _solve_until(var, v, deadline)
         qp = var["qp"]
         solve_time = time.perf_counter() - t0
         g = res.g
@@ -543,8 +621,8 @@ class DeePC:
         use_ts = use_sigma and cfg.lambda_y > 0 and not l2  # epigraph of ||sigma||_1
         g2 = cfg.g_norm == "l2"
         use_tg = cfg.lambda_g > 0 and not g2  # epigraph of ||g||_1
-        use_su = cfg.lambda_u > 0
-        use_sa = cfg.lambda_a > 0 and n >= 2
+        use_su = cfg.lambda_u > 0 and self._rates is None  # epigraphs of the inf-norm rates
+        use_sa = cfg.lambda_a > 0 and n >= 2 and self._rates is None
         sizes = [
             ("g", c),
             ("u", n * m),
@@ -625,6 +703,12 @@ class DeePC:
         if g2 and cfg.lambda_g > 0:
             P[self._sl["g"], self._sl["g"]] = 2.0 * cfg.lambda_g * sp.eye(c)
         P = sp.csc_matrix(P)
+        if self._rates is not None:  # squared rates: quadratic in u and y
+            blocks = [sp.csc_matrix((self._sl["g"].stop, self._sl["g"].stop))]
+            blocks += [sp.csc_matrix(self._rates["Puu"]), sp.csc_matrix(self._rates["Pyy"])]
+            rest = nx - self._sl["y"].stop
+            blocks += [sp.csc_matrix((rest, rest))] if rest else []
+            P = P + sp.block_diag(blocks, format="csc")
         q0 = np.zeros(nx)
         q0[self._sl["tg"]] = cfg.lambda_g
         q0[self._sl["ts"]] = cfg.lambda_y if use_ts else 0.0
@@ -693,6 +777,10 @@ class DeePC:
         q[self._sl["y"]] = -2.0 * (r @ self.Q).reshape(-1)
         if u_ref is not None:
             q[self._sl["u"]] = -2.0 * (u_ref @ self.R).reshape(-1)
+        if self._rates is not None:
+            q_u, q_y, _ = self._rate_linear(u_ini, y_ini)
+            q[self._sl["u"]] += q_u
+            q[self._sl["y"]] += q_y
         return q, l, u
 
     def _shifted(self, x: np.ndarray) -> np.ndarray:
@@ -718,6 +806,11 @@ class DeePC:
         """Forget the previous solution (e.g. after a pause): the next solve starts cold."""
         self._prev = None
         self._reset_penalty()
+        if self.config.solver == "osqp":
+            return
+        for var in [self._dense, *(self._penalty_variants or {}).values()]:
+            if var["fast"] is not None:
+                var["fast"].reset()
 
     # --- the objective -------------------------------------------------------------------
     def cost_of(self, u_ini, y_ini, r, g, u, y, sigma=None, u_ref=None) -> float:
@@ -731,13 +824,17 @@ class DeePC:
         cost = float(
             np.einsum("ki,ij,kj->", e, self.Q, e) + np.einsum("ki,ij,kj->", du_ref, self.R, du_ref)
         )
+
+        def rate(x):  # per-step norm of the rate terms, summed over the steps
+            if cfg.rate_norm == "l2":
+                return float((x * x).sum())
+            return float(np.abs(x).max(axis=1).sum())
+
         if cfg.lambda_u > 0:
-            du = np.diff(np.vstack([u_ini[-1:], u]), axis=0)
-            cost += cfg.lambda_u * float(np.abs(du).max(axis=1).sum())
+            cost += cfg.lambda_u * rate(np.diff(np.vstack([u_ini[-1:], u]), axis=0))
         if cfg.lambda_a > 0 and cfg.n >= 2:
             yy = np.vstack([y_ini[-1:], y])
-            a = (yy[2:] - 2 * yy[1:-1] + yy[:-2]) / cfg.dt**2
-            cost += cfg.lambda_a * float(np.abs(a).max(axis=1).sum())
+            cost += cfg.lambda_a * rate((yy[2:] - 2 * yy[1:-1] + yy[:-2]) / cfg.dt**2)
         if cfg.lambda_g > 0:
             g = np.asarray(g, dtype=float).ravel()
             cost += cfg.lambda_g * float(g @ g if cfg.g_norm == "l2" else np.abs(g).sum())
