@@ -8,9 +8,15 @@ recorded and replayed, side by side, by the pipeline's OSQP setting (eps 1e-4 re
 (``solver="osqp"``) and by the thesis's toolchain, CVXPY with Parameters + OSQP. A
 high-accuracy Clarabel solve of a subset of the instances gives the cost gaps.
 
+``--problem quadratic`` (or ``both``, the default) also benchmarks the all-quadratic variant
+(``sigma_norm``, ``g_norm`` and ``rate_norm`` 'l2' with the same lambdas: a changed problem,
+DeePCConfig), which the dense solver hands to ``qp_quadratic``; its baselines solve that
+same variant.
+
 Run:  .venv/bin/python benchmarks/bench_solver.py [--steps N] [--sizes 4dof,2dof,p6]
       [--baseline-steps N] [--ref-every K] [--time-limit S] [--repeat R]
-Prints one table per size and a summary; numbers are medians over --repeat runs.
+      [--problem thesis|quadratic|both]
+Prints one table per size and problem; numbers are medians over --repeat runs.
 """
 
 from __future__ import annotations
@@ -30,6 +36,8 @@ from deepc_ros.tools.pipeline import SOLVER_SETTINGS
 
 DT = 0.05
 PIPELINE_DEADLINE = 0.045  # s, the demo's solver deadline (of the 50 ms period)
+#: The all-quadratic variant: every penalty squared (a changed problem, labelled as such).
+QUADRATIC = dict(sigma_norm="l2", g_norm="l2", rate_norm="l2")
 LINKS = (2.85, 1.5, 0.53)  # boom, dipper (+ telescope stroke), shovel [m] (DESIGN.md s. 7)
 
 
@@ -196,11 +204,16 @@ class CvxpyBaseline:
             U @ np.linalg.cholesky(R + 1e-12 * np.eye(m))
         )
         du = cp.vstack([cp.reshape(U[0] - self.u_last, (1, m), order="C"), U[1:] - U[:-1]])
-        cost += cfg.lambda_u * cp.sum(cp.max(cp.abs(du), axis=1))
         yy = cp.vstack([cp.reshape(self.y_last, (1, p), order="C"), Y])
         acc = (yy[2:] - 2 * yy[1:-1] + yy[:-2]) / cfg.dt**2
-        cost += cfg.lambda_a * cp.sum(cp.max(cp.abs(acc), axis=1))
-        cost += cfg.lambda_g * cp.norm1(g) + cfg.lambda_y * cp.norm1(sig)
+        if cfg.rate_norm == "l2":
+            cost += cfg.lambda_u * cp.sum_squares(du) + cfg.lambda_a * cp.sum_squares(acc)
+        else:
+            cost += cfg.lambda_u * cp.sum(cp.max(cp.abs(du), axis=1))
+            cost += cfg.lambda_a * cp.sum(cp.max(cp.abs(acc), axis=1))
+        sq = cp.sum_squares
+        cost += cfg.lambda_g * (sq(g) if cfg.g_norm == "l2" else cp.norm1(g))
+        cost += cfg.lambda_y * (sq(sig) if cfg.sigma_norm == "l2" else cp.norm1(sig))
         self.prob = cp.Problem(cp.Minimize(cost), cons)
         self.g, self.u, self.y, self.sig = g, u, y, sig
 
@@ -245,12 +258,18 @@ def status_counts(recs):
     return ", ".join(f"{k} {v}" for k, v in sorted(out.items()))
 
 
-def run_size(key, args):
+def run_size(key, args, quadratic=False):
     sz = SIZES[key]
     data, rng = make_data(sz, args.seed, args.noise)
+    variant = dict(QUADRATIC) if quadratic else {}
     print(
         f"\n## {sz.name}: T_ini = N = {sz.t_ini}, T = {sz.T}, c = {data.columns} columns, "
         f"hr_y = {data.hr_y:.2f}, noise {args.noise}"
+        + (
+            " -- ALL-QUADRATIC VARIANT (sigma, g, rates squared: a changed problem)"
+            if quadratic
+            else " -- problem (6.3)"
+        )
     )
     dense_runs = []
     for _ in range(args.repeat):
@@ -261,6 +280,7 @@ def run_size(key, args):
             np.random.default_rng(args.seed + 1),
             args.noise,
             time_limit=args.time_limit,
+            **variant,
         )
         dense_runs.append(recs)
     recs = dense_runs[0]
@@ -272,11 +292,14 @@ def run_size(key, args):
     # straightforward OSQP and CVXPY + OSQP on the same instances
     nb = min(args.baseline_steps, len(inst))
     osqp_ctrl = DeePC(
-        data, config_for(sz, solver="osqp", eps_abs=1e-5, eps_rel=1e-5, max_iter=4000)
+        data,
+        config_for(sz, solver="osqp", eps_abs=1e-5, eps_rel=1e-5, max_iter=4000, **variant),
     )
     osqp_recs = replay(osqp_ctrl, inst[:nb])
     # what the pipeline runs inside the 45 ms deadline, on every instance (warm-started chain)
-    pipe_ctrl = DeePC(data, config_for(sz, **SOLVER_SETTINGS, time_limit=PIPELINE_DEADLINE))
+    pipe_ctrl = DeePC(
+        data, config_for(sz, **SOLVER_SETTINGS, time_limit=PIPELINE_DEADLINE, **variant)
+    )
     pipe_recs = replay(pipe_ctrl, inst)
     cfg = ctrl.config
     base = CvxpyBaseline(data, cfg, ctrl.Q, ctrl.R, ctrl.u_min, ctrl.u_max)
@@ -337,13 +360,19 @@ def run_size(key, args):
         )
     speed = stats([r[0] for r in base_recs])[0] / stats([r[0] for r in recs[:nb]])[0]
     certified = sum(1 for r in recs if math.isfinite(r[4].get("gap", math.inf)))
+    quad = sum(1 for r in recs if r[4].get("quadratic") == "solved")
     n_ref = sum(math.isfinite(v) for v in ref.values())
     print(
-        f"\ncertified by the active-set polish: {certified}/{len(recs)} steps; speed-up vs "
+        f"\ncertified by the active-set polish: {certified}/{len(recs)} steps"
+        + (f" (by qp_quadratic: {quad})" if quadratic else "")
+        + "; speed-up vs "
         f"CVXPY+OSQP on the same {nb} instances: {speed:.0f}x (medians); Clarabel "
         f"references: {n_ref}/{len(idx)}"
     )
     return dict(size=key, median=med[0], p99=med[1], speedup=speed)
+
+
+PROBLEMS = {"thesis": (False,), "quadratic": (True,), "both": (False, True)}
 
 
 def main(argv=None):
@@ -361,6 +390,12 @@ def main(argv=None):
     ap.add_argument("--repeat", type=int, default=1, help="closed-loop repetitions (medians)")
     ap.add_argument("--noise", type=float, default=1e-3, help="output noise std in the data")
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--problem",
+        choices=sorted(PROBLEMS),
+        default="both",
+        help="(6.3) itself, the all-quadratic variant (a changed problem), or both",
+    )
     args = ap.parse_args(argv)
     # CVXPY reports every inaccurate OSQP/Clarabel solve; the tables count them instead
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
@@ -373,7 +408,8 @@ def main(argv=None):
         )
         return 2
     for k in keys:
-        run_size(k, args)
+        for quadratic in PROBLEMS[args.problem]:
+            run_size(k, args, quadratic=quadratic)
     return 0
 
 

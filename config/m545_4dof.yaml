@@ -30,6 +30,11 @@ deepc_controller:
                        # problem for noisy outputs (eta 0.02: lambda_y 3e3, README)
     g_norm: l1         # l1 = thesis (6.3); l2 = lambda_g ||g||^2 (quadratic regularization,
                        # a changed problem; README, noise results)
+    rate_norm: inf     # inf = thesis (6.3); l2 = lambda_u ||du_k||^2, lambda_a ||a_k||^2 (a
+                       # changed problem). With sigma_norm, g_norm and rate_norm all l2 and
+                       # solver dense every solve is exact in ~1 ms (README, quadratic problem;
+                       # deepc_demo --problem quadratic uses lambda_g 1, lambda_y 1e8,
+                       # lambda_u 100, lambda_a 1)
     lambda_u: 10.0
     lambda_a: 10.0
     # boom, dipper [rad/s], telescope [m/s], shovel [rad/s]

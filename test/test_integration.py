@@ -226,6 +226,47 @@ def test_sample_bag_4dof_circle(tmp_path):
     assert res.u.shape[1] == 4
 
 
+def test_quadratic_problem_reaches_the_node_and_baselines_keep_the_thesis_cost(
+    tmp_path, monkeypatch
+):
+    """--problem quadratic: the node gets every norm squared and the dense solver (which
+    hands it to qp_quadratic); the scenario's own overrides still win; a bad name is one
+    clear error."""
+    from deepc_ros.tools import pipeline as pl
+
+    p = Scenario(problem="quadratic").controller_params()
+    assert {k: p[k] for k in pl.QUADRATIC_SETTINGS} == pl.QUADRATIC_SETTINGS
+    assert (
+        Scenario(problem="quadratic", controller={"lambda_g": 3.0}).controller_params()["lambda_g"]
+        == 3.0
+    )
+    with pytest.raises(pl.PipelineError, match="--problem must be one of thesis, quadratic"):
+        pl.validate(Scenario(problem="l2"))
+    assert Scenario().controller_params()["sigma_norm"] == "l1"
+    assert "rate_norm" not in Scenario().controller_params()  # the node's default: 'inf'
+    # --compare: DeePC runs the variant, the ARX-MPC and the PID keep (6.3)'s cost terms
+    seen = []
+    monkeypatch.setattr(
+        pl, "closed_loop", lambda sc, *a, name="DeePC", **k: seen.append((name, sc.problem))
+    )
+    sc = Scenario(duration=0.5, problem="quadratic")
+    pl.run_scenario(sc, tmp_path, bags=[_need(BAG_2DOF)], compare=True)
+    assert seen == [("DeePC", "quadratic"), ("ARX-MPC", "thesis"), ("PID", "thesis")]
+
+
+@pytest.mark.slow
+def test_sample_bag_4dof_quadratic_problem(tmp_path):
+    """The all-quadratic variant on the 4-DOF sample bag: every solve certified by the
+    active-set solver (no fallback), inside the 4-DOF bound (measured 0.026 m)."""
+    sc = Scenario(dof=4, duration=20.0, problem="quadratic")
+    build(sc, [_need(BAG_4DOF)], tmp_path / "h.npz")
+    res = closed_loop(sc, tmp_path / "h.npz")
+    m = res.metrics
+    assert m["c_prec"] <= C_PREC_4DOF and m["fallbacks"] == 0, m
+    assert m["statuses"] == {"solved": m["solves"]}, m
+    assert np.all(np.isfinite(res.u)) and np.all(np.abs(res.u) <= 0.4 + 1e-9)
+
+
 @pytest.mark.slow
 def test_4dof_fresh_collection_holds_the_redundant_joints(tmp_path):
     """4-DOF from a fresh collection with the pipeline's hold (R 100 and hold.* on telescope

@@ -2,7 +2,7 @@
 
     deepc_demo [--dof {2,4}] [--center X Z] [--radius R] [--period S] [--duration S]
                [--noise ETA] [--seed N] [--out DIR] [--collect-duration S] [--compare]
-               [--time-limit S] [--solver {osqp,dense}]
+               [--time-limit S] [--solver {osqp,dense}] [--problem {thesis,quadratic}]
 
 excitation + collection -> DIR/collect/ -> DIR/hankel.npz -> closed-loop DeePC on the circle
 -> DIR/closed_loop/ (joint_states, shovel_position, imu, joint_velocity_commands,
@@ -27,6 +27,7 @@ from deepc_ros.core.deepc import SOLVERS
 from deepc_ros.core.metrics import CRITICAL_BAND
 from deepc_ros.sim.m545 import RECOMMENDED_CIRCLE
 from deepc_ros.tools.pipeline import (
+    PROBLEMS,
     SOLVER,
     PipelineError,
     Scenario,
@@ -84,10 +85,18 @@ def make_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--solver",
         choices=SOLVERS,
-        default=SOLVER,
-        help="DeePC QP method: osqp (straightforward form at eps 1e-4, refined towards 1e-5 "
-        "in the time left; fits the 45 ms deadline) or dense (exact; 40-60 ms average on the "
-        "demo's data, so with --time-limit 2 in lockstep; README, robustness table)",
+        default=None,
+        help=f"DeePC QP method: osqp (straightforward form at eps 1e-4, refined towards 1e-5 "
+        f"in the time left; fits the 45 ms deadline) or dense (exact; 40-60 ms average on the "
+        f"demo's problem (6.3), so with --time-limit 2 in lockstep; about 1 ms on the "
+        f"quadratic problem). Default: {SOLVER} for (6.3), dense for --problem quadratic",
+    )
+    p.add_argument(
+        "--problem",
+        choices=PROBLEMS,
+        default="thesis",
+        help="thesis: the regularized problem (6.3); quadratic: every penalty squared (sigma, "
+        "g, input steps, accelerations: a changed problem, README), solved exactly in ~1 ms",
     )
     return p  # fmt: skip
 
@@ -226,7 +235,9 @@ def main(argv=None) -> int:
         noise=args.noise,
         seed=args.seed,
         collect_duration=args.collect_duration,
-        controller={"time_limit": args.time_limit, "solver": args.solver},
+        controller={"time_limit": args.time_limit}
+        | ({"solver": args.solver} if args.solver else {}),
+        problem=args.problem,
     )
     out = Path(args.out)
     progress = _progress_factory(True)
@@ -252,7 +263,7 @@ def main(argv=None) -> int:
         "scenario": {
             "dof": sc.dof, "center": list(sc.center), "radius": sc.radius,
             "period": sc.period, "duration": sc.duration, "noise": sc.noise, "seed": sc.seed,
-            "collect_duration": sc.collect_duration,
+            "collect_duration": sc.collect_duration, "problem": sc.problem,
         },
         "controller": sc.controller_params(),
         "hankel": {"columns": data.columns, "hr_y": data.hr_y, "t_ini": data.t_ini,
@@ -264,8 +275,9 @@ def main(argv=None) -> int:
     (out / "metrics.json").write_text(json.dumps(result, indent=2, default=float) + "\n")
     files = write_plots(runs, out, sc)
     print(f"\n{sc.dof}-DOF circle centre ({sc.center[0]:g}, {sc.center[1]:g}) m, radius "
-          f"{sc.radius:g} m, period {sc.period:g} s, {sc.duration:g} s, noise {sc.noise:g}; "
-          f"Hankel {data.columns} columns (hr_y {data.hr_y:.2f})")  # fmt: skip
+          f"{sc.radius:g} m, period {sc.period:g} s, {sc.duration:g} s, noise {sc.noise:g}, "
+          f"problem {sc.problem}; Hankel {data.columns} columns "
+          f"(hr_y {data.hr_y:.2f})")  # fmt: skip
     print(summary_table(runs))
     bags = ", ".join(str(r.bag) for r in runs)
     pngs = ", ".join(f.name for f in files)

@@ -95,6 +95,26 @@ CONTROLLER_DEFAULTS[4].update(HOLD_4DOF)
 #: 0.195 m, lambda_g 10 with lambda_y 1e4 / 3e3 / 1e3: 0.162 / 0.145 / 0.150 m, lambda_g 3:
 #: 0.39 m (two diverge); at 10 / 3e3, T_ini 15 / 30: 0.26 / 0.33 m, a 120 s collection 0.171 m.
 NOISY_DEFAULTS = {"t_ini": 20, "lambda_g": 10.0, "lambda_y": 3.0e3, "sigma_norm": "l2"}
+#: The all-quadratic variant of the problem (deepc_demo --problem quadratic; Scenario.problem):
+#: every penalty squared (DeePCConfig sigma_norm, g_norm and rate_norm 'l2': a changed
+#: problem, never the default), which the dense solver solves exactly in about 1 ms
+#: (qp_quadratic), so no solve comes near the deadline. Weights from a sweep on the 4-DOF
+#: fresh collections (seeds 0/1/2, 20 s, c_prec [m]): lambda_g 1 / lambda_y 1e8 0.028 /
+#: 0.026 / 0.029 (the thesis problem with OSQP inside 45 ms: 0.026 / 0.037 / 0.041); lambda_g
+#: 0.3 0.036 / 0.025 / 0.026, 3 0.032 / 0.031 / 0.092; lambda_y 1e6 0.025 / 0.024 / 0.070;
+#: lambda_u 10 / 1000 within 0.007 m; hr_y 5, N 30 or T_ini 15 diverge or miss on a seed.
+QUADRATIC_SETTINGS = {
+    "solver": "dense",
+    "sigma_norm": "l2",
+    "g_norm": "l2",
+    "rate_norm": "l2",
+    "lambda_g": 1.0,
+    "lambda_y": 1.0e8,
+    "lambda_u": 100.0,
+    "lambda_a": 1.0,
+}
+#: Scenario.problem: (6.3) itself, or the all-quadratic variant.
+PROBLEMS = ("thesis", "quadratic")
 #: With noise the recorded outputs are smoothed before the Hankel matrix is built
 #: (build_hankel --smooth-outputs, zero-phase, Hz). Measured at eta = 0.02, 30 s, 45 ms
 #: deadline, four circles: c_prec 0.87/0.52/1.49/1.14 m (drift) raw, 0.12/0.21/0.16/0.11 m.
@@ -144,6 +164,7 @@ class Scenario:
     shovel_angle: float | None = None
     telescope_stroke: float | None = None
     controller: dict = field(default_factory=dict)  #: overrides of CONTROLLER_DEFAULTS
+    problem: str = "thesis"  #: PROBLEMS: (6.3), or 'quadratic' (QUADRATIC_SETTINGS)
     #: DeePC outputs: the shovel point, optionally joint angles (held references, damping)
     outputs: tuple = POINT_NAMES
 
@@ -162,6 +183,8 @@ class Scenario:
         base = dict(CONTROLLER_DEFAULTS[self.dof])
         if self.noise > 0:
             base.update(NOISY_DEFAULTS)
+        if self.problem == "quadratic":
+            base.update(QUADRATIC_SETTINGS)
         return {**base, **self.controller}
 
     def reference(self, t0: float = 0.0, start=None) -> CircleReference:
@@ -185,6 +208,8 @@ def validate(sc: Scenario) -> None:
     """PipelineError naming the first bad setting (reachability of the circle included)."""
     if sc.dof not in (2, 4):
         raise PipelineError(f"--dof must be 2 or 4, got {sc.dof}")
+    if sc.problem not in PROBLEMS:
+        raise PipelineError(f"--problem must be one of {', '.join(PROBLEMS)}, got {sc.problem!r}")
     for name in ("radius", "period", "duration", "collect_duration"):
         v = getattr(sc, name)
         if not (math.isfinite(v) and v > 0):
@@ -656,6 +681,8 @@ def run_scenario(sc: Scenario, out_dir, *, bags=None, progress=None, compare=Fal
     if compare:
         from deepc_ros.core import baselines
 
+        # the baselines' cost is (6.3)'s without g and sigma, whatever DeePC's problem
+        base_sc = replace(sc, problem="thesis")
         for label, factory, sub in (
             ("ARX-MPC", baselines.arx_mpc_factory(), "closed_loop_arx"),
             ("PID", baselines.pid_factory(*frozen_joints(sc, True)), "closed_loop_pid"),
@@ -663,7 +690,7 @@ def run_scenario(sc: Scenario, out_dir, *, bags=None, progress=None, compare=Fal
             step = progress(label, sc.duration) if progress else None
             runs.append(
                 closed_loop(
-                    sc,
+                    base_sc,
                     out / "hankel.npz",
                     out / sub,
                     name=label,
