@@ -480,6 +480,8 @@ def assert_safe(rig, n_min):
         ({"stale_timeout": 0.01}, "'stale_timeout'"),
         ({"g_norm": "l0"}, "g_norm must be one of l1, l2"),
         ({"rate_norm": "l1"}, "rate_norm must be one of inf, l2"),
+        ({"online.window": 5}, "'online.window' must be 0 (off) or >= t_ini + n"),
+        ({"online.window": 200, "online.every": 0}, "'online.every' must be >= 1"),
         ({"hold.joints": ["telescope"]}, "'hold.joints': ['telescope'] not in 'joints'"),
         ({"hold.joints": ["dipper"], "hold.gain": -1.0}, "'hold.*': hold gain must be >= 0"),
         (
@@ -511,6 +513,21 @@ def test_corrupt_artifact_fails_configure_and_a_good_one_then_works(ctx, artifac
         node.set_parameters([Parameter("hankel_file", value=str(artifact))])
         assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
         assert node.loop is not None and node.last_error == ""
+    finally:
+        node.destroy_node()
+
+
+@pytest.mark.ros
+def test_online_window_wraps_the_solver_for_online_data_updates(ctx, artifact):
+    from deepc_ros.core.online import OnlineDeePC
+
+    online = {"online.window": T_INI + N + 10, "online.every": 3}
+    params = _params(controller_params(artifact, **online))
+    node = DeePCController(context=ctx, parameter_overrides=params)
+    try:
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert isinstance(node.solver, OnlineDeePC)
+        assert (node.solver.window, node.solver.every) == (T_INI + N + 10, 3)
     finally:
         node.destroy_node()
 

@@ -244,6 +244,12 @@ def test_quadratic_problem_reaches_the_node_and_baselines_keep_the_thesis_cost(
         pl.validate(Scenario(problem="l2"))
     assert Scenario().controller_params()["sigma_norm"] == "l1"
     assert "rate_norm" not in Scenario().controller_params()  # the node's default: 'inf'
+    # the online data update: on with the quadratic problem, off with (6.3), settable
+    assert p["online.window"] == pl.ONLINE_WINDOW["quadratic"] > 0
+    assert Scenario().controller_params()["online.window"] == 0
+    assert Scenario(online_window=60).controller_params()["online.window"] == 60
+    with pytest.raises(pl.PipelineError, match="--online-window must be 0 .off. or >= t_ini"):
+        pl.validate(Scenario(problem="quadratic", online_window=10))
     # --compare: DeePC runs the variant, the ARX-MPC and the PID keep (6.3)'s cost terms
     seen = []
     monkeypatch.setattr(

@@ -245,6 +245,34 @@ class HankelData:
             meta=dict(meta or {}),
         )
 
+    def with_window(self, u, y) -> HankelData:
+        """These data plus the Hankel columns of one more window u (T, m), y (T, p): the
+        mosaic from_trajectories would build with that window added (online update)."""
+        u, y = np.asarray(u, dtype=float), np.asarray(y, dtype=float)
+        L = self.t_ini + self.n
+        if u.ndim != 2 or y.ndim != 2 or u.shape[1] != self.m or y.shape[1] != self.p:
+            raise ValueError(
+                f"window must be u (T, {self.m}) and y (T, {self.p}), got {u.shape} and {y.shape}"
+            )
+        if u.shape[0] != y.shape[0] or u.shape[0] < L:
+            raise ValueError(f"window needs as many u as y samples, at least {L}")
+        Hu, Hy = block_hankel(u, L), block_hankel(y, L)
+        k_u, k_y = self.t_ini * self.m, self.t_ini * self.p
+        lengths = self.window_lengths + (u.shape[0],) if self.window_lengths else ()
+        return HankelData(
+            Up=np.hstack([self.Up, Hu[:k_u]]),
+            Uf=np.hstack([self.Uf, Hu[k_u:]]),
+            Yp=np.hstack([self.Yp, Hy[:k_y]]),
+            Yf=np.hstack([self.Yf, Hy[k_y:]]),
+            t_ini=self.t_ini,
+            n=self.n,
+            dt=self.dt,
+            input_names=self.input_names,
+            output_names=self.output_names,
+            window_lengths=lengths,
+            meta=dict(self.meta),
+        )
+
     # --- properties ----------------------------------------------------------------------
     @property
     def m(self) -> int:

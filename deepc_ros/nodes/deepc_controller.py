@@ -48,6 +48,7 @@ from deepc_ros.core.control_loop import (
 )
 from deepc_ros.core.deepc import DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
+from deepc_ros.core.online import DEFAULT_EVERY, OnlineDeePC
 from deepc_ros.core.reference import CircleReference, TimedPath, output_horizon
 from deepc_ros.nodes.common import (
     COMMAND_FORMATS,
@@ -107,6 +108,17 @@ PARAMETERS = (
         "hold.position",
         _DOUBLE_ARRAY,
         "hold pose, one value per hold joint (unset: their position at activation)",
+    ),
+    (
+        "online.window",
+        0,
+        "online data update: samples of the latest closed loop whose Hankel columns join the "
+        "artifact's (>= t_ini + n; 0 = off; core/online.py)",
+    ),
+    (
+        "online.every",
+        DEFAULT_EVERY,
+        "online data update: rebuild the problem every this many ticks",
     ),
     ("reference.type", "circle", "circle (built in) or topic (stamped nav_msgs/Path)"),
     ("reference.center", [5.5, 0.5], "circle centre [x, z] in the cabin frame (m)"),
@@ -268,6 +280,14 @@ class DeePCController(Node):
         s["time_limit"] = float(s["time_limit"]) if s["time_limit"] > 0.0 else None
         s["joints"], s["outputs"] = joints, outputs
         s["hold"] = _hold(s, joints)
+        window, every = int(s["online.window"]), int(s["online.every"])
+        if window and window < int(s["t_ini"]) + int(s["n"]):
+            raise ValueError(
+                f"parameter 'online.window' must be 0 (off) or >= t_ini + n = "
+                f"{int(s['t_ini']) + int(s['n'])}, got {window}"
+            )
+        if every < 1:
+            raise ValueError(f"parameter 'online.every' must be >= 1, got {every}")
         if s["reference.type"] == "circle":  # check now, not at the first tick
             _circle(s)
         return s
@@ -298,6 +318,8 @@ class DeePCController(Node):
                 raise ValueError(f"artifact pairing is {pairing} but parameter is {s['pairing']}")
             cfg = DeePCConfig(**{k: s[k] for k in (*DEEPC_FIELDS, *self._solver_fields)})
             solver = DeePC(data, cfg)
+            if s["online.window"]:
+                solver = OnlineDeePC(data, cfg, s["online.window"], s["online.every"])
             loop_cfg = LoopConfig(
                 m=len(s["joints"]),
                 p=len(s["outputs"]),
@@ -329,6 +351,12 @@ class DeePCController(Node):
             f"T_ini={cfg.t_ini}, N={cfg.n}, {data.columns} columns (hr_y {data.hr_y:.2f}), "
             f"budget {f'{cfg.time_limit} s' if cfg.time_limit else 'none'}, "
             f"pairing {s['pairing']}, reference {s['reference.type']}"
+            + (
+                f", online update of the last {s['online.window']} samples every "
+                f"{s['online.every']} ticks"
+                if s["online.window"]
+                else ""
+            )
         )
         return super().on_configure(state)
 

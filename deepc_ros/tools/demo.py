@@ -3,6 +3,7 @@
     deepc_demo [--dof {2,4}] [--center X Z] [--radius R] [--period S] [--duration S]
                [--noise ETA] [--seed N] [--out DIR] [--collect-duration S] [--compare]
                [--time-limit S] [--solver {osqp,dense}] [--problem {thesis,quadratic}]
+               [--online-window N]
 
 excitation + collection -> DIR/collect/ -> DIR/hankel.npz -> closed-loop DeePC on the circle
 -> DIR/closed_loop/ (joint_states, shovel_position, imu, joint_velocity_commands,
@@ -27,6 +28,7 @@ from deepc_ros.core.deepc import SOLVERS
 from deepc_ros.core.metrics import CRITICAL_BAND
 from deepc_ros.sim.m545 import RECOMMENDED_CIRCLE
 from deepc_ros.tools.pipeline import (
+    ONLINE_WINDOW,
     PROBLEMS,
     SOLVER,
     PipelineError,
@@ -97,6 +99,15 @@ def make_parser() -> argparse.ArgumentParser:
         default="thesis",
         help="thesis: the regularized problem (6.3); quadratic: every penalty squared (sigma, "
         "g, input steps, accelerations: a changed problem, README), solved exactly in ~1 ms",
+    )
+    p.add_argument(
+        "--online-window",
+        type=int,
+        default=None,
+        metavar="N",
+        help="online data update: the Hankel columns of the last N closed-loop samples join "
+        "the artifact's, rebuilt every 10 ticks (0 = off). Default: "
+        + ", ".join(f"{v} with --problem {k}" for k, v in ONLINE_WINDOW.items()),
     )
     return p  # fmt: skip
 
@@ -238,6 +249,7 @@ def main(argv=None) -> int:
         controller={"time_limit": args.time_limit}
         | ({"solver": args.solver} if args.solver else {}),
         problem=args.problem,
+        online_window=args.online_window,
     )
     out = Path(args.out)
     progress = _progress_factory(True)
@@ -264,6 +276,7 @@ def main(argv=None) -> int:
             "dof": sc.dof, "center": list(sc.center), "radius": sc.radius,
             "period": sc.period, "duration": sc.duration, "noise": sc.noise, "seed": sc.seed,
             "collect_duration": sc.collect_duration, "problem": sc.problem,
+            "online_window": sc.controller_params()["online.window"],
         },
         "controller": sc.controller_params(),
         "hankel": {"columns": data.columns, "hr_y": data.hr_y, "t_ini": data.t_ini,

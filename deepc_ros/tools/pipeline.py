@@ -115,6 +115,18 @@ QUADRATIC_SETTINGS = {
 }
 #: Scenario.problem: (6.3) itself, or the all-quadratic variant.
 PROBLEMS = ("thesis", "quadratic")
+#: Online data update (deepc_controller online.*, core/online.py) per problem: samples of the
+#: latest closed loop whose Hankel columns join the artifact's, rebuilt every ONLINE_EVERY
+#: ticks. On with the quadratic problem (a rebuild takes ~5 ms there). Measured there
+#: (ROS-free, 40 s, c_prec [m], mean over 2-DOF seeds 1/3, R 0.8 m / 15 s, R 0.4 m / 15 s and
+#: 4-DOF seeds 0/2, R 0.8 m / 30 s, centre (6, 0)): off 0.041; window 40 / 45 / 50 / 60 / 80
+#: every 10 ticks 0.026 / 0.022 / 0.022 / 0.025 / 0.037 (80: the fast 2-DOF circle 0.12);
+#: 45 every 20 0.026. With (6.3) and OSQP inside 45 ms it is mixed (4-DOF seeds 0/1: 0.033 /
+#: 0.035 -> 0.100 / 0.021 m), so off there.
+ONLINE_WINDOW = {"thesis": 0, "quadratic": 45}
+ONLINE_EVERY = 10
+#: Controller parameters of integer type (the rest of the numbers are passed as floats).
+INT_PARAMS = ("t_ini", "n", "online.window", "online.every")
 #: With noise the recorded outputs are smoothed before the Hankel matrix is built
 #: (build_hankel --smooth-outputs, zero-phase, Hz). Measured at eta = 0.02, 30 s, 45 ms
 #: deadline, four circles: c_prec 0.87/0.52/1.49/1.14 m (drift) raw, 0.12/0.21/0.16/0.11 m.
@@ -165,6 +177,8 @@ class Scenario:
     telescope_stroke: float | None = None
     controller: dict = field(default_factory=dict)  #: overrides of CONTROLLER_DEFAULTS
     problem: str = "thesis"  #: PROBLEMS: (6.3), or 'quadratic' (QUADRATIC_SETTINGS)
+    #: online data update window [samples] (0: off; None: ONLINE_WINDOW of the problem)
+    online_window: int | None = None
     #: DeePC outputs: the shovel point, optionally joint angles (held references, damping)
     outputs: tuple = POINT_NAMES
 
@@ -185,6 +199,9 @@ class Scenario:
             base.update(NOISY_DEFAULTS)
         if self.problem == "quadratic":
             base.update(QUADRATIC_SETTINGS)
+        window = ONLINE_WINDOW.get(self.problem, 0) if self.online_window is None else None
+        base["online.window"] = int(self.online_window if window is None else window)
+        base["online.every"] = ONLINE_EVERY
         return {**base, **self.controller}
 
     def reference(self, t0: float = 0.0, start=None) -> CircleReference:
@@ -210,6 +227,12 @@ def validate(sc: Scenario) -> None:
         raise PipelineError(f"--dof must be 2 or 4, got {sc.dof}")
     if sc.problem not in PROBLEMS:
         raise PipelineError(f"--problem must be one of {', '.join(PROBLEMS)}, got {sc.problem!r}")
+    cp = sc.controller_params()
+    window, need = cp["online.window"], int(cp["t_ini"]) + int(cp["n"])
+    if window and window < need:
+        raise PipelineError(
+            f"--online-window must be 0 (off) or >= t_ini + n = {need}, got {window}"
+        )
     for name in ("radius", "period", "duration", "collect_duration"):
         v = getattr(sc, name)
         if not (math.isfinite(v) and v > 0):
@@ -464,11 +487,11 @@ def closed_loop(
         "reference.phase": 0.0,
         "time_limit": 0.045,
         **{
-            k: (float(v) if isinstance(v, (int, float)) and k not in ("t_ini", "n") else v)
+            k: (float(v) if isinstance(v, (int, float)) and k not in INT_PARAMS else v)
             for k, v in cp.items()
         },
     }
-    for key in ("t_ini", "n"):
+    for key in INT_PARAMS:
         ctrl_params[key] = int(ctrl_params[key])
     for key in ("Q", "R", "u_min", "u_max"):
         ctrl_params[key] = [float(v) for v in np.atleast_1d(ctrl_params[key])]

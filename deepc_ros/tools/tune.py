@@ -39,7 +39,8 @@ BUDGET = 0.05  # s, one control period
 #: included: the controller on the machine then solves as the tuning measured.
 CONTROLLER_KEYS = ("t_ini", "n", "Q", "R", "lambda_g", "lambda_y", "lambda_u", "lambda_a",
                    "u_min", "u_max", "solver", "eps_abs", "eps_rel", "refine_eps", "sigma_norm",
-                   "g_norm", "rate_norm", "hold.joints", "hold.gain", "hold.max_rate")  # fmt: skip
+                   "g_norm", "rate_norm", "hold.joints", "hold.gain", "hold.max_rate",
+                   "online.window", "online.every")  # fmt: skip
 
 
 #: Optuna trial constraint: solve time p99 minus the budget [s] (feasible when <= 0).

@@ -1,0 +1,114 @@
+"""Online data update: DeePC on the artifact's columns plus those of the latest closed loop.
+
+The thesis could not update its Hankel matrix online in real time. With the all-quadratic
+problem (``DeePCConfig`` sigma/g/rate norms 'l2', ``qp_quadratic``) a new controller is built
+in a few milliseconds, so ``OnlineDeePC`` appends the Hankel columns of the last `window`
+samples of the loop itself (the rows the loop passes as u_ini, y_ini, strung together) to
+the artifact's columns and rebuilds the problem every `every` solves. The recorded data stay
+in the problem (they carry the excitation); the recent window adds the current operating
+region, which the linear predictor of the nonlinear arm fits best near where it is. Measured
+(README): 4-DOF c_prec 0.029 -> 0.013 m on the default circle; a longer window (80-100
+samples) destabilized the fast circles, so the window is short.
+
+The rows are collected from the calls themselves: consecutive calls overlap by t_ini - 1
+rows; when they do not (a history restart, ticks without a solve), collection starts again
+from the new call's rows, so a window never joins two separate stretches of the loop.
+"""
+
+from __future__ import annotations
+
+import time
+from collections import deque
+
+import numpy as np
+
+from deepc_ros.core.deepc import DeePC, DeePCConfig, DeePCSolution
+from deepc_ros.core.hankel import HankelData
+
+#: Defaults of the controller parameters online.window (samples; 0 = off) and online.every.
+DEFAULT_WINDOW = 45
+DEFAULT_EVERY = 10
+
+
+class OnlineDeePC:
+    """`DeePC` (same solve/reset API) whose data grow by the loop's latest `window` samples.
+
+    When `window` contiguous rows have been seen, and then every `every` solves, the
+    controller is rebuilt on ``data.with_window(u, y)`` (the last window's columns stay in
+    use across a history break until the next rebuild); the rebuild time is added to that call's
+    ``solve_time`` and reported in ``info["rebuild_time"]`` (0 otherwise).
+    ``info["online_columns"]`` is the number of appended columns in use.
+    """
+
+    def __init__(self, data: HankelData, config: DeePCConfig, window: int, every: int):
+        L = data.t_ini + data.n
+        if int(window) != window or window < L:
+            raise ValueError(f"online window must be an integer >= t_ini + n = {L}, got {window}")
+        if int(every) != every or every < 1:
+            raise ValueError(f"online every must be an integer >= 1, got {every}")
+        self.data, self.config = data, config
+        self.window, self.every = int(window), int(every)
+        self._base = DeePC(data, config)
+        self._ctrl = self._base
+        self._u: deque = deque(maxlen=self.window)
+        self._y: deque = deque(maxlen=self.window)
+        self._since = None  # calls since the last rebuild of this stretch (None: none yet)
+        self.rebuilds = 0
+
+    def __getattr__(self, name):  # Q, R, u_min, cost_of, ... of the controller in use
+        return getattr(self._ctrl, name)
+
+    @property
+    def columns(self) -> int:
+        """Columns of the controller in use (artifact + appended)."""
+        return self._ctrl.data.columns
+
+    def reset(self):
+        """Forget the loop's rows and go back to the artifact's data (history restart)."""
+        self._u.clear()
+        self._y.clear()
+        self._since = None
+        self._ctrl = self._base
+        self._base.reset()
+
+    def _record(self, u_ini: np.ndarray, y_ini: np.ndarray) -> None:
+        t = u_ini.shape[0]
+        if len(self._u) >= t:
+            prev_u = (
+                np.array(list(self._u)[-(t - 1) :]) if t > 1 else np.zeros((0, u_ini.shape[1]))
+            )
+            prev_y = (
+                np.array(list(self._y)[-(t - 1) :]) if t > 1 else np.zeros((0, y_ini.shape[1]))
+            )
+            if np.array_equal(prev_u, u_ini[:-1]) and np.array_equal(prev_y, y_ini[:-1]):
+                self._u.append(u_ini[-1].copy())
+                self._y.append(y_ini[-1].copy())
+                return
+        self._u.clear()
+        self._y.clear()
+        self._since = None
+        self._u.extend(np.array(u_ini, dtype=float))
+        self._y.extend(np.array(y_ini, dtype=float))
+
+    def solve(self, u_ini, y_ini, r, u_ref=None) -> DeePCSolution:
+        """Record this call's rows, rebuild when due, then solve (DeePC.solve)."""
+        u_ini = np.asarray(u_ini, dtype=float)
+        y_ini = np.asarray(y_ini, dtype=float)
+        rebuild = 0.0
+        if u_ini.ndim == 2 and y_ini.ndim == 2 and np.all(np.isfinite(u_ini)):
+            self._record(u_ini, y_ini)
+            full = len(self._u) == self.window
+            if full and (self._since is None or self._since >= self.every):
+                t0 = time.perf_counter()
+                data = self.data.with_window(np.array(self._u), np.array(self._y))
+                self._ctrl = DeePC(data, self.config)
+                self.rebuilds += 1
+                self._since = 0
+                rebuild = time.perf_counter() - t0
+            if self._since is not None:
+                self._since += 1
+        sol = self._ctrl.solve(u_ini, y_ini, r, u_ref=u_ref)
+        sol.solve_time += rebuild
+        sol.info["rebuild_time"] = rebuild
+        sol.info["online_columns"] = self._ctrl.data.columns - self.data.columns
+        return sol

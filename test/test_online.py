@@ -1,0 +1,118 @@
+"""Online data update (core/online.py): the appended columns are the loop's own rows, the
+problem is rebuilt on schedule and exactly, a history break restarts the collection, and
+bad settings are refused."""
+
+import numpy as np
+import pytest
+
+from deepc_ros.core.deepc import DeePC, DeePCConfig
+from deepc_ros.core.hankel import HankelData
+from deepc_ros.core.online import OnlineDeePC
+from deepc_ros.sim.two_link import LinearTwoLink
+
+T_INI, N = 4, 8
+L = T_INI + N
+
+
+def _data(seed=0, T=120):
+    rng = np.random.default_rng(seed)
+    plant = LinearTwoLink(0.05)
+    plant.reset()
+    u, y = rng.uniform(-3, 3, size=(T, 2)), np.zeros((T, 2))
+    for k in range(T):
+        y[k] = plant.output()
+        plant.step(u[k])
+    return HankelData.from_trajectories(u, y, T_INI, N, dt=0.05), u, y
+
+
+def _config(**kw):
+    args = dict(
+        t_ini=T_INI, n=N, dt=0.05, Q=100.0, R=0.01, lambda_g=0.1, lambda_y=1e4,
+        lambda_u=0.5, lambda_a=1e-4, u_min=-3.0, u_max=3.0,
+        sigma_norm="l2", g_norm="l2", rate_norm="l2",
+    )  # fmt: skip
+    args.update(kw)
+    return DeePCConfig(**args)
+
+
+def test_with_window_is_the_mosaic_with_one_more_window():
+    d, u, y = _data()
+    u2, y2 = u[:30] * 0.5, y[:30] + 1.0
+    a = d.with_window(u2, y2)
+    b = HankelData.from_trajectories([u, u2], [y, y2], T_INI, N, dt=0.05)
+    for name in ("Up", "Yp", "Uf", "Yf"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    assert a.window_lengths == (120, 30) and a.columns == d.columns + 30 - L + 1
+    with pytest.raises(ValueError, match="at least 12"):
+        d.with_window(u2[:5], y2[:5])
+    with pytest.raises(ValueError, match=r"u \(T, 2\) and y \(T, 2\)"):
+        d.with_window(u2[:, :1], y2)
+
+
+def _closed_loop(ctrl, steps, break_at=None):
+    """Track a step on the linear two-link arm; the calls' (u_ini, y_ini, r) and solutions."""
+    plant = LinearTwoLink(0.05)
+    plant.reset()
+    hu, hy = [np.zeros(2)] * T_INI, [np.zeros(2)] * T_INI
+    r = np.tile([0.3, 0.5], (N, 1))
+    calls, sols = [], []
+    for k in range(steps):
+        if k == break_at:  # a history restart: the rows no longer continue the last call's
+            hu, hy = [np.zeros(2)] * T_INI, [np.full(2, 0.01)] * T_INI
+        y_now = plant.output()
+        call = (np.array(hu[-T_INI:]), np.array(hy[-T_INI:]), r)
+        sol = ctrl.solve(*call)
+        calls.append(call)
+        sols.append(sol)
+        hu.append(sol.u[0])
+        hy.append(y_now)
+        plant.step(sol.u[0])
+    return calls, sols
+
+
+def test_rebuilds_on_schedule_from_the_rows_the_loop_passed():
+    d, _, _ = _data()
+    window, every = 20, 5
+    ctrl = OnlineDeePC(d, _config(), window, every)
+    calls, sols = _closed_loop(ctrl, 40)
+    # the window fills after window - T_INI + 1 calls, then a rebuild every `every` calls
+    first = window - T_INI  # index of the call that completes the window
+    appended = [s.info["online_columns"] for s in sols]
+    assert appended[:first] == [0] * first
+    assert appended[first] == window - L + 1
+    rebuilt = [k for k, s in enumerate(sols) if s.info["rebuild_time"] > 0]
+    assert rebuilt == list(range(first, 40, every)), rebuilt
+    assert ctrl.rebuilds == len(rebuilt)
+    assert all(s.solve_time >= s.info["rebuild_time"] for s in sols)
+    # the appended window is the stitched rows of the calls: the same columns, the same plan
+    k = rebuilt[-1]
+    span = calls[k - window + T_INI : k + 1]  # the calls whose rows make up the window
+    rows_u = np.vstack([span[0][0][:-1]] + [c[0][-1:] for c in span])
+    rows_y = np.vstack([span[0][1][:-1]] + [c[1][-1:] for c in span])
+    fresh = DeePC(d.with_window(rows_u, rows_y), _config())
+    sol = fresh.solve(*calls[k])
+    assert sol.status == "solved" and sols[k].status == "solved"
+    assert abs(sol.cost - sols[k].cost) <= 1e-9 * sol.cost
+    np.testing.assert_allclose(sol.u, sols[k].u, atol=1e-9)
+
+
+def test_a_history_break_restarts_the_collection_and_reset_returns_to_the_artifact():
+    d, _, _ = _data()
+    ctrl = OnlineDeePC(d, _config(), 20, 5)
+    _, sols = _closed_loop(ctrl, 40, break_at=25)
+    appended = [s.info["online_columns"] for s in sols]
+    assert appended[24] > 0  # filled and rebuilt before the break
+    # after the break no rows from before it: the window refills before the next rebuild
+    assert all(s.info["rebuild_time"] == 0 for s in sols[25 : 25 + 20 - T_INI])
+    ctrl.reset()
+    assert ctrl.columns == d.columns
+    z = np.zeros((T_INI, 2))
+    assert ctrl.solve(z, z, np.zeros((N, 2))).info["online_columns"] == 0
+
+
+def test_bad_settings_are_refused_by_name():
+    d, _, _ = _data()
+    with pytest.raises(ValueError, match="online window must be an integer >= t_ini \\+ n = 12"):
+        OnlineDeePC(d, _config(), 11, 5)
+    with pytest.raises(ValueError, match="online every must be an integer >= 1"):
+        OnlineDeePC(d, _config(), 20, 0)
