@@ -40,8 +40,8 @@ deepc_controller:
     rate_norm: inf     # inf = thesis (6.3); l2 = lambda_u ||du_k||^2, lambda_a ||a_k||^2 (a
                        # changed problem). With sigma_norm, g_norm and rate_norm all l2 and
                        # solver dense every solve is exact in ~1 ms (README, quadratic problem;
-                       # deepc_demo --problem quadratic uses lambda_g 1, lambda_y 1e8,
-                       # lambda_u 100, lambda_a 1)
+                       # deepc_demo --problem quadratic uses lambda_g 3 (2-DOF) / 0.5
+                       # (4-DOF), lambda_y 1e8, lambda_u 100, lambda_a 1)
     lambda_u: 10.0     # input slew rate ||du_k||_inf (6.1): smoother commands
     lambda_a: 1.0      # output acceleration ||a_k||_inf (6.2): less 1-2 Hz chassis motion
     u_min: [-0.4]      # joint velocity limits [rad/s]; one value or one per joint
@@ -60,6 +60,14 @@ deepc_controller:
     eps_abs: 1.0e-4
     eps_rel: 1.0e-4
     refine_eps: 1.0e-5
+
+    # --- online data update (core/online.py; README, the controller) ---
+    online:
+      window: 0          # samples of the latest closed loop whose Hankel columns join the
+                         # artifact's (>= t_ini + n; 0 = off). deepc_demo --problem quadratic:
+                         # 45 (every 5), with the all-quadratic problem (a rebuild takes
+                         # ~5 ms there)
+      every: 10          # rebuild the problem every this many ticks
 
     # --- safety ---
     stale_timeout: 0.1     # inputs older than this [s] (2 periods) -> zero command, ERROR

@@ -33,8 +33,8 @@ deepc_controller:
     rate_norm: inf     # inf = thesis (6.3); l2 = lambda_u ||du_k||^2, lambda_a ||a_k||^2 (a
                        # changed problem). With sigma_norm, g_norm and rate_norm all l2 and
                        # solver dense every solve is exact in ~1 ms (README, quadratic problem;
-                       # deepc_demo --problem quadratic uses lambda_g 1, lambda_y 1e8,
-                       # lambda_u 100, lambda_a 1)
+                       # deepc_demo --problem quadratic uses lambda_g 3 (2-DOF) / 0.5
+                       # (4-DOF), lambda_y 1e8, lambda_u 100, lambda_a 1)
     lambda_u: 10.0
     lambda_a: 10.0
     # boom, dipper [rad/s], telescope [m/s], shovel [rad/s]
@@ -48,6 +48,14 @@ deepc_controller:
       gain: 0.3        # [1/s] u_ref = clip(gain * (pose - q), -max_rate, max_rate)
       max_rate: 0.1    # [rad/s, m/s]
       # position: [0.8, 0.0]   # hold pose [m, rad]; unset = the pose at activation
+
+    # --- online data update (core/online.py; README, the controller) ---
+    online:
+      window: 0          # samples of the latest closed loop whose Hankel columns join the
+                         # artifact's (>= t_ini + n; 0 = off). deepc_demo --problem quadratic:
+                         # 45 (every 5), with the all-quadratic problem (a rebuild takes
+                         # ~5 ms there)
+      every: 10          # rebuild the problem every this many ticks
 
     # --- safety ---
     stale_timeout: 0.1

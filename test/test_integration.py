@@ -234,8 +234,10 @@ def test_quadratic_problem_reaches_the_node_and_baselines_keep_the_thesis_cost(
     clear error."""
     from deepc_ros.tools import pipeline as pl
 
-    p = Scenario(problem="quadratic").controller_params()
-    assert {k: p[k] for k in pl.QUADRATIC_SETTINGS} == pl.QUADRATIC_SETTINGS
+    for dof in (2, 4):
+        p = Scenario(dof=dof, problem="quadratic").controller_params()
+        want = pl.QUADRATIC_SETTINGS[dof]
+        assert {k: p[k] for k in want} == want and want["rate_norm"] == "l2"
     assert (
         Scenario(problem="quadratic", controller={"lambda_g": 3.0}).controller_params()["lambda_g"]
         == 3.0

@@ -28,6 +28,7 @@ from deepc_ros.core.deepc import SOLVERS
 from deepc_ros.core.metrics import CRITICAL_BAND
 from deepc_ros.sim.m545 import RECOMMENDED_CIRCLE
 from deepc_ros.tools.pipeline import (
+    ONLINE_EVERY,
     ONLINE_WINDOW,
     PROBLEMS,
     SOLVER,
@@ -106,7 +107,7 @@ def make_parser() -> argparse.ArgumentParser:
         default=None,
         metavar="N",
         help="online data update: the Hankel columns of the last N closed-loop samples join "
-        "the artifact's, rebuilt every 10 ticks (0 = off). Default: "
+        f"the artifact's, rebuilt every {ONLINE_EVERY} ticks (0 = off). Default: "
         + ", ".join(f"{v} with --problem {k}" for k, v in ONLINE_WINDOW.items()),
     )
     return p  # fmt: skip

@@ -95,36 +95,40 @@ CONTROLLER_DEFAULTS[4].update(HOLD_4DOF)
 #: 0.195 m, lambda_g 10 with lambda_y 1e4 / 3e3 / 1e3: 0.162 / 0.145 / 0.150 m, lambda_g 3:
 #: 0.39 m (two diverge); at 10 / 3e3, T_ini 15 / 30: 0.26 / 0.33 m, a 120 s collection 0.171 m.
 NOISY_DEFAULTS = {"t_ini": 20, "lambda_g": 10.0, "lambda_y": 3.0e3, "sigma_norm": "l2"}
-#: The all-quadratic variant of the problem (deepc_demo --problem quadratic; Scenario.problem):
-#: every penalty squared (DeePCConfig sigma_norm, g_norm and rate_norm 'l2': a changed
+#: The all-quadratic variant of the problem (deepc_demo --problem quadratic; Scenario.problem),
+#: per DOF: every penalty squared (DeePCConfig sigma_norm, g_norm and rate_norm 'l2': a changed
 #: problem, never the default), which the dense solver solves exactly in about 1 ms
-#: (qp_quadratic), so no solve comes near the deadline. Weights from a sweep on the 4-DOF
-#: fresh collections (seeds 0/1/2, 20 s, c_prec [m]): lambda_g 1 / lambda_y 1e8 0.028 /
-#: 0.026 / 0.029 (the thesis problem with OSQP inside 45 ms: 0.026 / 0.037 / 0.041); lambda_g
-#: 0.3 0.036 / 0.025 / 0.026, 3 0.032 / 0.031 / 0.092; lambda_y 1e6 0.025 / 0.024 / 0.070;
-#: lambda_u 10 / 1000 within 0.007 m; hr_y 5, N 30 or T_ini 15 diverge or miss on a seed.
-QUADRATIC_SETTINGS = {
+#: (qp_quadratic), so no solve comes near the deadline; with the online data update below.
+#: Weights from ROS-free sweeps of the same loop (DeePC + M545Sim, 40 s, fresh collections,
+#: c_prec [m]). Without the update, 4-DOF seeds 0/1/2 (20 s): lambda_g 1 / lambda_y 1e8
+#: 0.028 / 0.026 / 0.029 (the thesis problem with OSQP inside 45 ms: 0.026 / 0.037 / 0.041);
+#: lambda_y 1e6 0.025 / 0.024 / 0.070. With it (window 45): lambda_g 1 / 0.5 / 0.3 every 5
+#: ticks, eight 4-DOF circles, mean 0.024 / 0.021 / 0.023, R 0.8 m / 15 s 0.26 / 0.082 / 0.096;
+#: seven 2-DOF scenarios lambda_g 1 / 3 / 10 (every 10) 0.017 / 0.012 / 0.014, lambda_g 3 every
+#: 5 0.011; lambda_u 1000 instead of 100 and lambda_a 0 within 0.002 m.
+_QUADRATIC = {
     "solver": "dense",
     "sigma_norm": "l2",
     "g_norm": "l2",
     "rate_norm": "l2",
-    "lambda_g": 1.0,
     "lambda_y": 1.0e8,
     "lambda_u": 100.0,
     "lambda_a": 1.0,
 }
+QUADRATIC_SETTINGS = {2: {**_QUADRATIC, "lambda_g": 3.0}, 4: {**_QUADRATIC, "lambda_g": 0.5}}
 #: Scenario.problem: (6.3) itself, or the all-quadratic variant.
 PROBLEMS = ("thesis", "quadratic")
 #: Online data update (deepc_controller online.*, core/online.py) per problem: samples of the
 #: latest closed loop whose Hankel columns join the artifact's, rebuilt every ONLINE_EVERY
 #: ticks. On with the quadratic problem (a rebuild takes ~5 ms there). Measured there
-#: (ROS-free, 40 s, c_prec [m], mean over 2-DOF seeds 1/3, R 0.8 m / 15 s, R 0.4 m / 15 s and
-#: 4-DOF seeds 0/2, R 0.8 m / 30 s, centre (6, 0)): off 0.041; window 40 / 45 / 50 / 60 / 80
-#: every 10 ticks 0.026 / 0.022 / 0.022 / 0.025 / 0.037 (80: the fast 2-DOF circle 0.12);
-#: 45 every 20 0.026. With (6.3) and OSQP inside 45 ms it is mixed (4-DOF seeds 0/1: 0.033 /
-#: 0.035 -> 0.100 / 0.021 m), so off there.
+#: (ROS-free, 40 s, lambda_g 1, c_prec [m], mean over 2-DOF seeds 1/3, R 0.8 m / 15 s,
+#: R 0.4 m / 15 s and 4-DOF seeds 0/2, R 0.8 m / 30 s, centre (6, 0)): off 0.041; window 40 /
+#: 45 / 50 / 60 / 80 every 10 ticks 0.026 / 0.022 / 0.022 / 0.025 / 0.037 (80: the fast 2-DOF
+#: circle 0.12); 45 every 20 0.026; every 5 better than 10 with the weights above. With (6.3)
+#: and OSQP inside 45 ms it is mixed (4-DOF seeds 0/1: 0.033 / 0.035 -> 0.100 / 0.021 m), so
+#: off there.
 ONLINE_WINDOW = {"thesis": 0, "quadratic": 45}
-ONLINE_EVERY = 10
+ONLINE_EVERY = 5
 #: Controller parameters of integer type (the rest of the numbers are passed as floats).
 INT_PARAMS = ("t_ini", "n", "online.window", "online.every")
 #: With noise the recorded outputs are smoothed before the Hankel matrix is built
@@ -198,7 +202,7 @@ class Scenario:
         if self.noise > 0:
             base.update(NOISY_DEFAULTS)
         if self.problem == "quadratic":
-            base.update(QUADRATIC_SETTINGS)
+            base.update(QUADRATIC_SETTINGS[self.dof])
         window = ONLINE_WINDOW.get(self.problem, 0) if self.online_window is None else None
         base["online.window"] = int(self.online_window if window is None else window)
         base["online.every"] = ONLINE_EVERY
