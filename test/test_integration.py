@@ -246,6 +246,9 @@ def test_quadratic_problem_reaches_the_node_and_baselines_keep_the_thesis_cost(
         pl.validate(Scenario(problem="l2"))
     assert Scenario().controller_params()["sigma_norm"] == "l1"
     assert "rate_norm" not in Scenario().controller_params()  # the node's default: 'inf'
+    noisy = Scenario(problem="quadratic", noise=0.02).controller_params()
+    assert {k: noisy[k] for k in pl.QUADRATIC_NOISY} == pl.QUADRATIC_NOISY
+    assert noisy["t_ini"] == pl.NOISY_DEFAULTS["t_ini"] and noisy["rate_norm"] == "l2"
     # the online data update: on with the quadratic problem, off with (6.3), settable
     assert p["online.window"] == pl.ONLINE_WINDOW["quadratic"] > 0
     assert Scenario().controller_params()["online.window"] == 0

@@ -116,6 +116,11 @@ _QUADRATIC = {
     "lambda_a": 1.0,
 }
 QUADRATIC_SETTINGS = {2: {**_QUADRATIC, "lambda_g": 3.0}, 4: {**_QUADRATIC, "lambda_g": 0.5}}
+#: With noise on top (T_ini 20 and the smoothing of NOISY_DEFAULTS stay): the slack of the
+#: noisy settings and more regularization. Eight 2-DOF scenarios at eta 0.02 (README), mean
+#: c_prec [m]: lambda_g 3 / 10 / 30 with lambda_y 3e3 0.24 (one diverges) / 0.129 / 0.123,
+#: lambda_g 10 with lambda_y 1e4 0.13 (six scenarios); (6.3)'s noisy defaults 0.150.
+QUADRATIC_NOISY = {"lambda_g": 30.0, "lambda_y": 3.0e3}
 #: Scenario.problem: (6.3) itself, or the all-quadratic variant.
 PROBLEMS = ("thesis", "quadratic")
 #: Online data update (deepc_controller online.*, core/online.py) per problem: samples of the
@@ -203,6 +208,8 @@ class Scenario:
             base.update(NOISY_DEFAULTS)
         if self.problem == "quadratic":
             base.update(QUADRATIC_SETTINGS[self.dof])
+            if self.noise > 0:
+                base.update(QUADRATIC_NOISY)
         window = ONLINE_WINDOW.get(self.problem, 0) if self.online_window is None else None
         base["online.window"] = int(self.online_window if window is None else window)
         base["online.every"] = ONLINE_EVERY
