@@ -70,3 +70,29 @@ def solve_reference_of(ctrl, u_ini, y_ini, r, output_bounds=False, u_ref=None):
         ctrl.data, ctrl.config, ctrl.Q, ctrl.R, u_ini, y_ini, r, ctrl.u_min, ctrl.u_max,
         ctrl.y_min if output_bounds else None, ctrl.y_max if output_bounds else None, u_ref,
     )  # fmt: skip
+
+
+def two_link_closed_loop(ctrl, t_ini, n, steps, reset_each_step=False, break_at=None):
+    """Track the step (0.3, 0.5) on the linear two-link arm: (solutions, the (u_ini, y_ini,
+    r) of every call). `break_at`: at that step the history restarts (other rows)."""
+    from deepc_ros.sim.two_link import LinearTwoLink
+
+    plant = LinearTwoLink(0.05)
+    plant.reset()
+    hu, hy = [np.zeros(2)] * t_ini, [np.zeros(2)] * t_ini  # at rest: a true trajectory
+    target = np.tile([0.3, 0.5], (n, 1))
+    sols, calls = [], []
+    for k in range(steps):
+        if k == break_at:  # the rows no longer continue the last call's
+            hu, hy = [np.zeros(2)] * t_ini, [np.full(2, 0.01)] * t_ini
+        y_now = plant.output()
+        call = (np.array(hu[-t_ini:]), np.array(hy[-t_ini:]), target)
+        if reset_each_step:
+            ctrl.reset()
+        sol = ctrl.solve(*call)
+        sols.append(sol)
+        calls.append(call)
+        hu.append(sol.u[0])
+        hy.append(y_now)
+        plant.step(sol.u[0])
+    return sols, calls

@@ -18,6 +18,9 @@ def _random_lti_data(seed, m=2, p=2, nx=4, T=90, t_ini=4, n=6, noise=0.01):
     return HankelData.from_trajectories(u, y, t_ini, n, dt=0.05), u, y, rng
 
 
+L2_SIGMA_G = dict(sigma_norm="l2", g_norm="l2")
+ALL_L2 = dict(**L2_SIGMA_G, rate_norm="l2")
+QUADRATIC = dict(lambda_g=0.5, lambda_y=30.0, lambda_u=5.0, lambda_a=1e-3, ub=0.3, **ALL_L2)
 CASES = [
     # lambda_g, lambda_y, lambda_u, lambda_a, u_bound, y_bounds
     dict(lambda_g=0.5, lambda_y=3.0, lambda_u=1.0, lambda_a=1e-3, ub=0.3),
@@ -30,39 +33,12 @@ CASES = [
     # the squared g option: lambda_g ||g||_2^2 instead of the l1 regularizer
     dict(lambda_g=0.5, lambda_y=3.0, lambda_u=1.0, lambda_a=1e-3, ub=0.3, g_norm="l2"),
     # both squared options together
-    dict(
-        lambda_g=2.0,
-        lambda_y=30.0,
-        lambda_u=0.2,
-        lambda_a=1e-2,
-        ub=0.5,
-        sigma_norm="l2",
-        g_norm="l2",
-    ),
+    dict(lambda_g=2.0, lambda_y=30.0, lambda_u=0.2, lambda_a=1e-2, ub=0.5, **L2_SIGMA_G),
     # squared rate terms (lambda_u ||du_k||^2, lambda_a ||a_k||^2) with the l1 terms: the IPM
     dict(lambda_g=0.5, lambda_y=3.0, lambda_u=5.0, lambda_a=1e-4, ub=0.3, rate_norm="l2"),
     # every term squared: the quadratic active-set solver, also with output bounds
-    dict(
-        lambda_g=0.5,
-        lambda_y=30.0,
-        lambda_u=5.0,
-        lambda_a=1e-3,
-        ub=0.3,
-        sigma_norm="l2",
-        g_norm="l2",
-        rate_norm="l2",
-    ),
-    dict(
-        lambda_g=0.5,
-        lambda_y=30.0,
-        lambda_u=5.0,
-        lambda_a=1e-3,
-        ub=0.3,
-        yb=(-0.5, 1.2),
-        sigma_norm="l2",
-        g_norm="l2",
-        rate_norm="l2",
-    ),
+    QUADRATIC,
+    dict(QUADRATIC, yb=(-0.5, 1.2)),
 ]
 
 

@@ -4,6 +4,7 @@ bad settings are refused."""
 
 import numpy as np
 import pytest
+from deepc_reference import two_link_closed_loop
 
 from deepc_ros.core.deepc import DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
@@ -50,23 +51,7 @@ def test_with_window_is_the_mosaic_with_one_more_window():
 
 
 def _closed_loop(ctrl, steps, break_at=None):
-    """Track a step on the linear two-link arm; the calls' (u_ini, y_ini, r) and solutions."""
-    plant = LinearTwoLink(0.05)
-    plant.reset()
-    hu, hy = [np.zeros(2)] * T_INI, [np.zeros(2)] * T_INI
-    r = np.tile([0.3, 0.5], (N, 1))
-    calls, sols = [], []
-    for k in range(steps):
-        if k == break_at:  # a history restart: the rows no longer continue the last call's
-            hu, hy = [np.zeros(2)] * T_INI, [np.full(2, 0.01)] * T_INI
-        y_now = plant.output()
-        call = (np.array(hu[-T_INI:]), np.array(hy[-T_INI:]), r)
-        sol = ctrl.solve(*call)
-        calls.append(call)
-        sols.append(sol)
-        hu.append(sol.u[0])
-        hy.append(y_now)
-        plant.step(sol.u[0])
+    sols, calls = two_link_closed_loop(ctrl, T_INI, N, steps, break_at=break_at)
     return calls, sols
 
 

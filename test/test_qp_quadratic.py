@@ -4,7 +4,7 @@ started, deterministic, a feasible point at the deadline, and a clear fallback."
 
 import numpy as np
 import pytest
-from deepc_reference import solve_reference_of
+from deepc_reference import solve_reference_of, two_link_closed_loop
 
 from deepc_ros.core import qp_quadratic
 from deepc_ros.core.deepc import DeePC, DeePCConfig
@@ -53,24 +53,7 @@ def _target():
 
 
 def _closed_loop(ctrl, steps=40, reset_each_step=False):
-    """Track a step on the linear two-link arm; (solutions, the u_ini/y_ini/r of each)."""
-    plant = LinearTwoLink(0.05)
-    plant.reset()
-    hist_u, hist_y = [np.zeros(2)] * T_INI, [np.zeros(2)] * T_INI
-    target = _target()
-    sols, calls = [], []
-    for _ in range(steps):
-        y_now = plant.output()
-        call = (np.array(hist_u[-T_INI:]), np.array(hist_y[-T_INI:]), target)
-        if reset_each_step:
-            ctrl.reset()
-        sol = ctrl.solve(*call)
-        sols.append(sol)
-        calls.append(call)
-        hist_u.append(sol.u[0])
-        hist_y.append(y_now)
-        plant.step(sol.u[0])
-    return sols, calls
+    return two_link_closed_loop(ctrl, T_INI, N, steps, reset_each_step=reset_each_step)
 
 
 def test_closed_loop_optimum_matches_the_interior_point_method_and_osqp(monkeypatch):

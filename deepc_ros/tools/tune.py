@@ -182,9 +182,11 @@ def _c(rec) -> float:
 
 def write_best(out: Path, params: dict, artifact: str | None, metrics: dict) -> Path:
     """best.yaml: a deepc_controller parameter file (doubles keep their decimal point)."""
+    from deepc_ros.tools.pipeline import INT_PARAMS
+
     ros = {}
     for k, v in controller_keys(params).items():
-        if k in ("t_ini", "n"):
+        if k in INT_PARAMS:
             v = int(v)
         elif isinstance(v, (list, tuple, np.ndarray)):
             v = [x if isinstance(x, str) else float(x) for x in v]
