@@ -1,6 +1,6 @@
 """Launch-free integration tests: the whole chain with the real nodes on simulated time.
 
-Each closed-loop run is 15-20 s of simulated tracking (lockstep, about real time on two
+Each closed-loop run is 15-40 s of simulated tracking (lockstep, about real time on two
 loaded cores). Bounds (measured values in the README / the lead's report):
 
 * 2-DOF, circle R = 0.5 m, T = 20 s about (5.5, 0.5) m: c_prec <= 0.05 m, e_max <= 0.15 m
@@ -8,7 +8,8 @@ loaded cores). Bounds (measured values in the README / the lead's report):
   eta = 0.02 (c_prec on the true shovel point) only <= NOISE_BOUND;
 * 4-DOF, same circle: c_prec <= C_PREC_4DOF (the target; measured 0.023 m), from the sample
   bag and from a fresh collection, where the hold keeps telescope and shovel off their limits;
-* the baselines run through the same node (their ranking is reported, not asserted);
+* the baselines run through the same node; their ranking is asserted for the all-quadratic
+  problem with the online update at 4-DOF (40 s: DeePC below both), reported otherwise;
 * lambda_u = lambda_a = 10 put less energy into the 1-2 Hz chassis band than 0 (Fig. 6.2);
 * shovel-angle mismatch (data at 0 deg, tracking at 45 deg, Fig. 6.5): still tracks, within
   MISMATCH_BOUND.
@@ -276,6 +277,21 @@ def test_sample_bag_4dof_quadratic_problem(tmp_path):
     assert m["c_prec"] <= C_PREC_4DOF and m["fallbacks"] == 0, m
     assert m["statuses"] == {"solved": m["solves"]}, m
     assert np.all(np.isfinite(res.u)) and np.all(np.abs(res.u) <= 0.4 + 1e-9)
+
+
+@pytest.mark.slow
+def test_4dof_quadratic_problem_with_online_update_beats_both_baselines(tmp_path):
+    """Fresh 4-DOF collection, 40 s, --problem quadratic --compare: DeePC (the all-quadratic
+    problem with the online data update) has a lower c_prec than the ARX-MPC and the PID in
+    the same run (measured 0.011 against 0.018 and 0.013 m; README), and every DeePC solve
+    was certified."""
+    sc = Scenario(dof=4, duration=40.0, problem="quadratic")
+    _, (deepc, arx, pid) = run_scenario(sc, tmp_path, compare=True)
+    d = deepc.metrics
+    assert d["c_prec"] < min(arx.metrics["c_prec"], pid.metrics["c_prec"]), (
+        d["c_prec"], arx.metrics["c_prec"], pid.metrics["c_prec"]
+    )  # fmt: skip
+    assert d["c_prec"] <= C_PREC_4DOF and d["statuses"] == {"solved": d["solves"]}, d
 
 
 @pytest.mark.slow
