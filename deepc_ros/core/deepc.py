@@ -41,7 +41,7 @@ Two solvers, both exact (``DeePCConfig.solver``):
   When every term is quadratic (above) the problem goes to ``qp_quadratic.QuadraticQP``
   instead, a primal active-set method on precomputed factorizations, warm-started from the
   previous step's shifted active set and certified by a KKT check; the interior point
-  method remains its fallback (``info["quadratic"]``: 'solved' or 'fell_back').
+  method remains its fallback (``info["quadratic"]``: its status, or 'fell_back').
 * ``'osqp'``: the straightforward sparse formulation (variables g, u, y, sigma and epigraph
   variables t_g >= |g|, t_s >= |sigma|, s_k >= |du_k|_inf, e_k >= |a_k|_inf with the a-rows
   scaled by dt^2), built once; each call updates only q, l, u and warm-starts from the
@@ -276,7 +276,8 @@ def _solve_until(var: dict, v: QPVectors, deadline) -> QPResult:
             if out is not None:
                 break
     if fast is not None:
-        out.info["quadratic"] = "solved" if out.info.get("method") else "fell_back"
+        # the quadratic solver's own status (solved, time_limit), or that it gave up
+        out.info["quadratic"] = out.status if out.info.get("method") else "fell_back"
     return out
 
 
