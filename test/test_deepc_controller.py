@@ -623,6 +623,22 @@ def test_tiny_time_budget_keeps_commands_finite_and_flowing(rig_factory, artifac
 
 
 @pytest.mark.ros
+def test_online_update_reports_its_columns_in_diagnostics(rig_factory, artifact):
+    """online.window: once the window has filled, the problem runs on the artifact's columns
+    plus the window's, and /diagnostics says how many; commands stay safe throughout."""
+    window = T_INI + N + 2
+    online = {"online.window": window, "online.every": 2}
+    rig = rig_factory(controller_params(artifact, autostart=True, **online), lockstep=False)
+    ticks = T_INI + window + 5
+    rig.drive(ticks)
+    assert_safe(rig, ticks)
+    cols = [int(values_of(s).get("online_columns", -1)) for s in rig.diags]
+    solving = [c for c in cols if c >= 0]
+    assert solving and solving[0] == 0 and solving[-1] == window - T_INI - N + 1, cols
+    assert rig.ctrl.solver.rebuilds >= 2
+
+
+@pytest.mark.ros
 def test_float64_multi_array_commands_in_joint_order(rig_factory, artifact):
     rig = rig_factory(
         controller_params(artifact, autostart=True),

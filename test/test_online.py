@@ -101,3 +101,21 @@ def test_bad_settings_are_refused_by_name():
         OnlineDeePC(d, _config(), 11, 5)
     with pytest.raises(ValueError, match="online every must be an integer >= 1"):
         OnlineDeePC(d, _config(), 20, 0)
+
+
+def test_a_failed_rebuild_keeps_the_previous_data(monkeypatch):
+    from deepc_ros.core import online
+
+    d, _, _ = _data()
+    ctrl = OnlineDeePC(d, _config(), 20, 5)
+    built = []
+
+    def failing(data, config):
+        built.append(data.columns)
+        raise ValueError("singular data")
+
+    monkeypatch.setattr(online, "DeePC", failing)
+    calls, sols = _closed_loop(ctrl, 25)
+    assert built and ctrl.rebuilds == 0
+    assert all(s.status == "solved" and s.info["online_columns"] == 0 for s in sols)
+    assert "singular data" in sols[20 - T_INI].info["online_error"]

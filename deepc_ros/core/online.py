@@ -37,7 +37,8 @@ class OnlineDeePC:
     controller is rebuilt on ``data.with_window(u, y)`` (the last window's columns stay in
     use across a history break until the next rebuild); the rebuild time is added to that call's
     ``solve_time`` and reported in ``info["rebuild_time"]`` (0 otherwise).
-    ``info["online_columns"]`` is the number of appended columns in use.
+    ``info["online_columns"]`` is the number of appended columns in use. A rebuild that fails
+    (bad data) keeps the controller in use and says why in ``info["online_error"]``.
     """
 
     def __init__(self, data: HankelData, config: DeePCConfig, window: int, every: int):
@@ -94,15 +95,18 @@ class OnlineDeePC:
         """Record this call's rows, rebuild when due, then solve (DeePC.solve)."""
         u_ini = np.asarray(u_ini, dtype=float)
         y_ini = np.asarray(y_ini, dtype=float)
-        rebuild = 0.0
+        rebuild, error = 0.0, ""
         if u_ini.ndim == 2 and y_ini.ndim == 2 and np.all(np.isfinite(u_ini)):
             self._record(u_ini, y_ini)
             full = len(self._u) == self.window
             if full and (self._since is None or self._since >= self.every):
                 t0 = time.perf_counter()
-                data = self.data.with_window(np.array(self._u), np.array(self._y))
-                self._ctrl = DeePC(data, self.config)
-                self.rebuilds += 1
+                try:
+                    data = self.data.with_window(np.array(self._u), np.array(self._y))
+                    self._ctrl = DeePC(data, self.config)
+                    self.rebuilds += 1
+                except (ValueError, np.linalg.LinAlgError) as exc:
+                    error = f"online update failed, previous data kept: {exc}"
                 self._since = 0
                 rebuild = time.perf_counter() - t0
             if self._since is not None:
@@ -111,4 +115,6 @@ class OnlineDeePC:
         sol.solve_time += rebuild
         sol.info["rebuild_time"] = rebuild
         sol.info["online_columns"] = self._ctrl.data.columns - self.data.columns
+        if error:
+            sol.info["online_error"] = error
         return sol

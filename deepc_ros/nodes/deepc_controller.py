@@ -549,6 +549,14 @@ class DeePCController(Node):
             "command": " ".join(f"{v:.4f}" for v in res.u),
             "warnings": res.message if res.level > 0 else "",
         }
+        info = getattr(sol, "info", None) or {}
+        if "online_columns" in info:  # the online data update (online.*)
+            values["online_columns"] = str(info["online_columns"])
+        if info.get("online_error"):
+            values["warnings"] = "; ".join(
+                w for w in (values["warnings"], info["online_error"]) if w
+            )
+            self.get_logger().warning(info["online_error"])
         status_msg = DiagnosticStatus(
             level=bytes([res.level]),
             name=f"{self.get_name()}: DeePC loop",
