@@ -65,9 +65,9 @@ deepc_controller:
     online:
       window: 0          # samples of the latest closed loop whose Hankel columns join the
                          # artifact's (>= t_ini + n; 0 = off). deepc_demo --problem quadratic:
-                         # 45 (every 5), with the all-quadratic problem (a rebuild takes
+                         # 45, with the all-quadratic problem (a rebuild takes
                          # ~5 ms there)
-      every: 10          # rebuild the problem every this many ticks
+      every: 5           # rebuild the problem every this many ticks
 
     # --- safety ---
     stale_timeout: 0.1     # inputs older than this [s] (2 periods) -> zero command, ERROR

@@ -7,8 +7,9 @@ samples of the loop itself (the rows the loop passes as u_ini, y_ini, strung tog
 the artifact's columns and rebuilds the problem every `every` solves. The recorded data stay
 in the problem (they carry the excitation); the recent window adds the current operating
 region, which the linear predictor of the nonlinear arm fits best near where it is. Measured
-(README): 4-DOF c_prec 0.029 -> 0.013 m on the default circle; a longer window (80-100
-samples) destabilized the fast circles, so the window is short.
+(README): 4-DOF c_prec 0.029 -> 0.011 m on the default circle, 0.26 -> 0.080 m on the fast
+large circle; a longer window (80-100 samples) destabilized the fast circles, so the window
+is short.
 
 The rows are collected from the calls themselves: consecutive calls overlap by t_ini - 1
 rows; when they do not (a history restart, ticks without a solve), collection starts again
@@ -25,9 +26,8 @@ import numpy as np
 from deepc_ros.core.deepc import DeePC, DeePCConfig, DeePCSolution
 from deepc_ros.core.hankel import HankelData
 
-#: Defaults of the controller parameters online.window (samples; 0 = off) and online.every.
-DEFAULT_WINDOW = 45
-DEFAULT_EVERY = 10
+#: Default of the controller parameter online.every (the pipeline's ONLINE_EVERY).
+DEFAULT_EVERY = 5
 
 
 class OnlineDeePC:
@@ -73,14 +73,10 @@ class OnlineDeePC:
         self._base.reset()
 
     def _record(self, u_ini: np.ndarray, y_ini: np.ndarray) -> None:
-        t = u_ini.shape[0]
-        if len(self._u) >= t:
-            prev_u = (
-                np.array(list(self._u)[-(t - 1) :]) if t > 1 else np.zeros((0, u_ini.shape[1]))
-            )
-            prev_y = (
-                np.array(list(self._y)[-(t - 1) :]) if t > 1 else np.zeros((0, y_ini.shape[1]))
-            )
+        t, tail = u_ini.shape[0], len(self._u) - (u_ini.shape[0] - 1)
+        if tail >= 1:  # the last t - 1 rows seen must be this call's first t - 1
+            prev_u = np.array(list(self._u)[tail:]).reshape(t - 1, u_ini.shape[1])
+            prev_y = np.array(list(self._y)[tail:]).reshape(t - 1, y_ini.shape[1])
             if np.array_equal(prev_u, u_ini[:-1]) and np.array_equal(prev_y, y_ini[:-1]):
                 self._u.append(u_ini[-1].copy())
                 self._y.append(y_ini[-1].copy())
@@ -96,7 +92,8 @@ class OnlineDeePC:
         u_ini = np.asarray(u_ini, dtype=float)
         y_ini = np.asarray(y_ini, dtype=float)
         rebuild, error = 0.0, ""
-        if u_ini.ndim == 2 and y_ini.ndim == 2 and np.all(np.isfinite(u_ini)):
+        finite = np.all(np.isfinite(u_ini)) and np.all(np.isfinite(y_ini))
+        if u_ini.ndim == 2 and y_ini.ndim == 2 and finite:
             self._record(u_ini, y_ini)
             full = len(self._u) == self.window
             if full and (self._since is None or self._since >= self.every):

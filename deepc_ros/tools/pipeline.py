@@ -29,6 +29,7 @@ import numpy as np
 from deepc_ros.core import metrics
 from deepc_ros.core.channels import ACTIVE_JOINTS, POINT_NAMES
 from deepc_ros.core.deepc import GOOD_STATUSES
+from deepc_ros.core.online import DEFAULT_EVERY
 from deepc_ros.core.reference import CircleReference
 from deepc_ros.sim.m545 import (
     RECOMMENDED_CIRCLE,
@@ -133,7 +134,7 @@ PROBLEMS = ("thesis", "quadratic")
 #: and OSQP inside 45 ms it is mixed (4-DOF seeds 0/1: 0.033 / 0.035 -> 0.100 / 0.021 m), so
 #: off there.
 ONLINE_WINDOW = {"thesis": 0, "quadratic": 45}
-ONLINE_EVERY = 5
+ONLINE_EVERY = DEFAULT_EVERY
 #: Controller parameters of integer type (the rest of the numbers are passed as floats).
 INT_PARAMS = ("t_ini", "n", "online.window", "online.every")
 #: With noise the recorded outputs are smoothed before the Hankel matrix is built
@@ -210,8 +211,10 @@ class Scenario:
             base.update(QUADRATIC_SETTINGS[self.dof])
             if self.noise > 0:
                 base.update(QUADRATIC_NOISY)
-        window = ONLINE_WINDOW.get(self.problem, 0) if self.online_window is None else None
-        base["online.window"] = int(self.online_window if window is None else window)
+        window = self.online_window
+        base["online.window"] = int(
+            ONLINE_WINDOW.get(self.problem, 0) if window is None else window
+        )
         base["online.every"] = ONLINE_EVERY
         return {**base, **self.controller}
 
