@@ -65,8 +65,8 @@ deepc_controller:
     online:
       window: 0          # samples of the latest closed loop whose Hankel columns join the
                          # artifact's (>= t_ini + n; 0 = off). deepc_demo --problem quadratic:
-                         # 45, with the all-quadratic problem (a rebuild takes
-                         # ~5 ms there)
+                         # t_ini + n + 15 (45 at t_ini 10, n 20), with the all-quadratic
+                         # problem (a rebuild takes ~5 ms there)
       every: 5           # rebuild the problem every this many ticks
 
     # --- safety ---

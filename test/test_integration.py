@@ -251,7 +251,7 @@ def test_quadratic_problem_reaches_the_node_and_baselines_keep_the_thesis_cost(
     assert {k: noisy[k] for k in pl.QUADRATIC_NOISY} == pl.QUADRATIC_NOISY
     assert noisy["t_ini"] == pl.NOISY_DEFAULTS["t_ini"] and noisy["rate_norm"] == "l2"
     # the online data update: on with the quadratic problem, off with (6.3), settable
-    assert p["online.window"] == pl.ONLINE_WINDOW["quadratic"] > 0
+    assert p["online.window"] == p["t_ini"] + p["n"] - 1 + pl.ONLINE_COLUMNS["quadratic"] == 45
     assert Scenario().controller_params()["online.window"] == 0
     assert Scenario(online_window=60).controller_params()["online.window"] == 60
     with pytest.raises(pl.PipelineError, match="--online-window must be 0 .off. or >= t_ini"):

@@ -28,8 +28,8 @@ from deepc_ros.core.deepc import SOLVERS
 from deepc_ros.core.metrics import CRITICAL_BAND
 from deepc_ros.sim.m545 import RECOMMENDED_CIRCLE
 from deepc_ros.tools.pipeline import (
+    ONLINE_COLUMNS,
     ONLINE_EVERY,
-    ONLINE_WINDOW,
     PROBLEMS,
     SOLVER,
     PipelineError,
@@ -108,7 +108,10 @@ def make_parser() -> argparse.ArgumentParser:
         metavar="N",
         help="online data update: the Hankel columns of the last N closed-loop samples join "
         f"the artifact's, rebuilt every {ONLINE_EVERY} ticks (0 = off). Default: "
-        + ", ".join(f"{v} with --problem {k}" for k, v in ONLINE_WINDOW.items()),
+        + ", ".join(
+            f"{f'T_ini + N - 1 + {v} ({v} columns)' if v else 0} with --problem {k}"
+            for k, v in ONLINE_COLUMNS.items()
+        ),
     )
     return p  # fmt: skip
 

@@ -133,7 +133,9 @@ PROBLEMS = ("thesis", "quadratic")
 #: circle 0.12); 45 every 20 0.026; every 5 better than 10 with the weights above. With (6.3)
 #: and OSQP inside 45 ms it is mixed (4-DOF seeds 0/1: 0.033 / 0.035 -> 0.100 / 0.021 m), so
 #: off there.
-ONLINE_WINDOW = {"thesis": 0, "quadratic": 45}
+#: As appended columns, so the window follows T_ini + N (16 columns: 45 samples at T_ini 10,
+#: N 20; 55 with the noisy T_ini 20).
+ONLINE_COLUMNS = {"thesis": 0, "quadratic": 16}
 ONLINE_EVERY = DEFAULT_EVERY
 #: Controller parameters of integer type (the rest of the numbers are passed as floats).
 INT_PARAMS = ("t_ini", "n", "online.window", "online.every")
@@ -187,7 +189,7 @@ class Scenario:
     telescope_stroke: float | None = None
     controller: dict = field(default_factory=dict)  #: overrides of CONTROLLER_DEFAULTS
     problem: str = "thesis"  #: PROBLEMS: (6.3), or 'quadratic' (QUADRATIC_SETTINGS)
-    #: online data update window [samples] (0: off; None: ONLINE_WINDOW of the problem)
+    #: online data update window [samples] (0: off; None: ONLINE_COLUMNS of the problem)
     online_window: int | None = None
     #: DeePC outputs: the shovel point, optionally joint angles (held references, damping)
     outputs: tuple = POINT_NAMES
@@ -211,10 +213,10 @@ class Scenario:
             base.update(QUADRATIC_SETTINGS[self.dof])
             if self.noise > 0:
                 base.update(QUADRATIC_NOISY)
-        window = self.online_window
-        base["online.window"] = int(
-            ONLINE_WINDOW.get(self.problem, 0) if window is None else window
-        )
+        window, cols = self.online_window, ONLINE_COLUMNS.get(self.problem, 0)
+        if window is None:  # the problem's default: that many columns, for these horizons
+            window = int(base["t_ini"]) + int(base["n"]) - 1 + cols if cols else 0
+        base["online.window"] = int(window)
         base["online.every"] = ONLINE_EVERY
         return {**base, **self.controller}
 
