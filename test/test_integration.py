@@ -254,6 +254,8 @@ def test_quadratic_problem_reaches_the_node_and_baselines_keep_the_thesis_cost(
     assert p["online.window"] == p["t_ini"] + p["n"] - 1 + pl.ONLINE_COLUMNS["quadratic"] == 45
     assert Scenario().controller_params()["online.window"] == 0
     assert Scenario(online_window=60).controller_params()["online.window"] == 60
+    longer = Scenario(problem="quadratic", controller={"t_ini": 25, "n": 25}).controller_params()
+    assert longer["online.window"] == 25 + 25 - 1 + pl.ONLINE_COLUMNS["quadratic"]  # follows
     with pytest.raises(pl.PipelineError, match="--online-window must be 0 .off. or >= t_ini"):
         pl.validate(Scenario(problem="quadratic", online_window=10))
     # --compare: DeePC runs the variant, the ARX-MPC and the PID keep (6.3)'s cost terms

@@ -65,6 +65,36 @@ def test_best_yaml_is_loaded_by_the_controller_params_file(tmp_path):
         rclpy.try_shutdown(context=ctx)
 
 
+def test_quadratic_problem_tunes_into_a_best_yaml_the_controller_runs(tmp_path):
+    """--problem quadratic: the scenario carries it, and its best.yaml (squared norms, dense
+    solver, the online window as an integer) configures a controller with the update on."""
+    from deepc_ros.core.online import OnlineDeePC
+
+    args = tune.make_parser().parse_args(["procedure", "--problem", "quadratic", "--dof", "2"])
+    sc = tune.scenario_from_args(args)
+    assert sc.problem == "quadratic"
+    art = tmp_path / "h.npz"
+    build(sc, [BAG_2DOF], art)
+    params = sc.controller_params()
+    path = tune.write_best(tmp_path, params, str(art), {"c_prec": 0.01, "t_solve_avg": 0.001})
+    ctx = Context()
+    rclpy.init(context=ctx, args=["--ros-args", "--params-file", str(path)])
+    try:
+        node = DeePCController(context=ctx)
+        try:
+            assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS, node.last_error
+            assert isinstance(node.solver, OnlineDeePC)
+            assert node.solver.window == params["online.window"] > 0
+            cfg = node.solver.config
+            assert (cfg.solver, cfg.sigma_norm, cfg.g_norm, cfg.rate_norm) == (
+                "dense", "l2", "l2", "l2"
+            )  # fmt: skip
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
 def test_bad_bag_gives_one_line(tmp_path, capsys):
     code = tune.main(["procedure", "--bag", str(tmp_path / "nope"), "--out", str(tmp_path)])
     err = capsys.readouterr().err.strip().splitlines()

@@ -213,12 +213,12 @@ class Scenario:
             base.update(QUADRATIC_SETTINGS[self.dof])
             if self.noise > 0:
                 base.update(QUADRATIC_NOISY)
+        out = {"online.every": ONLINE_EVERY, **base, **self.controller}
         window, cols = self.online_window, ONLINE_COLUMNS.get(self.problem, 0)
         if window is None:  # the problem's default: that many columns, for these horizons
-            window = int(base["t_ini"]) + int(base["n"]) - 1 + cols if cols else 0
-        base["online.window"] = int(window)
-        base["online.every"] = ONLINE_EVERY
-        return {**base, **self.controller}
+            window = int(out["t_ini"]) + int(out["n"]) - 1 + cols if cols else 0
+        out.setdefault("online.window", int(window))
+        return out
 
     def reference(self, t0: float = 0.0, start=None) -> CircleReference:
         """The circle (joins at phase 0, counter-clockwise)."""

@@ -85,6 +85,12 @@ def make_parser() -> argparse.ArgumentParser:
         s.add_argument("--budget", type=float, default=BUDGET, help="solve-time budget [s]")
         s.add_argument("--out", default="tune_out")
         s.add_argument("--quiet", action="store_true", help="no progress bars")
+        s.add_argument(
+            "--problem",
+            choices=("thesis", "quadratic"),
+            default="thesis",
+            help="tune (6.3) or the all-quadratic variant with the online update (README)",
+        )
     s = sub.choices["procedure"]
     s.add_argument("--lambda-y", type=_floats, default=[1e2, 1e3, 1e4, 1e5, 1e6])
     s.add_argument("--sigma-target", type=float, default=0.01,
@@ -108,7 +114,7 @@ def scenario_from_args(args):
     return Scenario(
         dof=args.dof, center=tuple(args.center), radius=args.radius, period=args.period,
         duration=args.duration, noise=args.noise, seed=args.seed,
-        collect_duration=args.collect_duration,
+        collect_duration=args.collect_duration, problem=args.problem,
     )  # fmt: skip
 
 
