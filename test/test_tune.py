@@ -1,5 +1,6 @@
 """deepc_tune: the thesis procedure and the Optuna search (two workers on one SQLite file)."""
 
+import contextlib
 import json
 import math
 from pathlib import Path
@@ -40,29 +41,36 @@ def test_best_yaml_nests_the_hold_parameters_and_reads_them_back(tmp_path):
     assert not any(k.startswith("hold.") for k in two)
 
 
+@contextlib.contextmanager
+def _configured_from(params_file):
+    """A deepc_controller started with --params-file `params_file`, configured (asserted)."""
+    ctx = Context()
+    rclpy.init(context=ctx, args=["--ros-args", "--params-file", str(params_file)])
+    try:
+        node = DeePCController(context=ctx)
+        try:
+            assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS, node.last_error
+            yield node
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=ctx)
+
+
 def test_best_yaml_is_loaded_by_the_controller_params_file(tmp_path):
     art = tmp_path / "h.npz"
     build(Scenario(controller={"t_ini": 15, "n": 15}), [BAG_2DOF], art)
     params = {**Scenario().controller_params(), "t_ini": 15, "n": 15, "lambda_y": math.inf}
     path = tune.write_best(tmp_path, params, str(art), {"c_prec": 0.02, "t_solve_avg": 0.01})
     assert tune.load_params_file(path)["t_ini"] == 15
-    ctx = Context()
-    rclpy.init(context=ctx, args=["--ros-args", "--params-file", str(path)])
-    try:
-        node = DeePCController(context=ctx)
-        try:
-            assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS, node.last_error
-            assert node.get_parameter("t_ini").value == 15
-            assert node.get_parameter("lambda_y").value == math.inf
-            assert node.get_parameter("hankel_file").value == str(art.resolve())
-            # the QP method and tolerance the tuning measured with, not the node's defaults
-            cfg = node.solver.config
-            want = ("osqp", params["eps_abs"], params["refine_eps"])
-            assert (cfg.solver, cfg.eps_abs, cfg.refine_eps) == want, cfg
-        finally:
-            node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=ctx)
+    with _configured_from(path) as node:
+        assert node.get_parameter("t_ini").value == 15
+        assert node.get_parameter("lambda_y").value == math.inf
+        assert node.get_parameter("hankel_file").value == str(art.resolve())
+        # the QP method and tolerance the tuning measured with, not the node's defaults
+        cfg = node.solver.config
+        want = ("osqp", params["eps_abs"], params["refine_eps"])
+        assert (cfg.solver, cfg.eps_abs, cfg.refine_eps) == want, cfg
 
 
 def test_quadratic_problem_tunes_into_a_best_yaml_the_controller_runs(tmp_path):
@@ -77,22 +85,13 @@ def test_quadratic_problem_tunes_into_a_best_yaml_the_controller_runs(tmp_path):
     build(sc, [BAG_2DOF], art)
     params = sc.controller_params()
     path = tune.write_best(tmp_path, params, str(art), {"c_prec": 0.01, "t_solve_avg": 0.001})
-    ctx = Context()
-    rclpy.init(context=ctx, args=["--ros-args", "--params-file", str(path)])
-    try:
-        node = DeePCController(context=ctx)
-        try:
-            assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS, node.last_error
-            assert isinstance(node.solver, OnlineDeePC)
-            assert node.solver.window == params["online.window"] > 0
-            cfg = node.solver.config
-            assert (cfg.solver, cfg.sigma_norm, cfg.g_norm, cfg.rate_norm) == (
-                "dense", "l2", "l2", "l2"
-            )  # fmt: skip
-        finally:
-            node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=ctx)
+    with _configured_from(path) as node:
+        assert isinstance(node.solver, OnlineDeePC)
+        assert node.solver.window == params["online.window"] > 0
+        cfg = node.solver.config
+        assert (cfg.solver, cfg.sigma_norm, cfg.g_norm, cfg.rate_norm) == (
+            "dense", "l2", "l2", "l2"
+        )  # fmt: skip
 
 
 def test_bad_bag_gives_one_line(tmp_path, capsys):

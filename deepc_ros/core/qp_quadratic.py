@@ -78,11 +78,10 @@ class QuadraticQP:
         Hr = self.N.T @ self.H @ self.N
         self.Lr = Lr = sl.cholesky(0.5 * (Hr + Hr.T), lower=True)
         B = sl.solve_triangular(Lr, self.N.T, lower=True).T  # N Lr^-T: W = B B'
-        self.W = B @ B.T  # the equality-reduced inverse of H
         self.C = self.Zf[self.ib]
         CB = self.C @ B
         self.M = CB @ CB.T
-        self.WC = self.W @ self.C.T
+        self.WC = B @ CB.T  # W C', without forming the c x c W
         if self.ib.size:
             _check_pd(self.M, "C W C' (bounded rows not reachable)")
         # warm start over the bounded rows: which previous bounded row each one inherits
