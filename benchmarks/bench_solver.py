@@ -367,7 +367,9 @@ def run_size(key, args, quadratic=False):
         + (f" (by qp_quadratic: {quad})" if quadratic else "")
         + "; speed-up vs "
         f"CVXPY+OSQP on the same {nb} instances: {speed:.0f}x (medians); Clarabel "
-        f"references: {n_ref}/{len(idx)}"
+        f"references: {n_ref}/{len(idx)}; pipeline OSQP: one refactorization "
+        f"{pipe_ctrl.refactor_time * 1e3:.1f} ms, adaptive rho "
+        f"{'on' if pipe_ctrl.adaptive_rho else 'off (above RHO_UPDATE_SHARE of the deadline)'}"
     )
     return dict(size=key, median=med[0], p99=med[1], speedup=speed)
 

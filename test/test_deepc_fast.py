@@ -127,6 +127,25 @@ def test_osqp_polishes_only_without_a_deadline():
     assert a.ok and b.ok
 
 
+def test_osqp_keeps_rho_fixed_when_a_refactorization_could_overrun_the_deadline(monkeypatch):
+    """A rho update refactors the KKT system without checking the deadline: when one setup
+    takes more than RHO_UPDATE_SHARE of the time limit, rho stays fixed (and says so)."""
+    import deepc_ros.core.deepc as deepc_mod
+
+    data, u_ini, y_ini, r = _lti_instance(3)
+    kw = dict(solver="osqp", max_iter=100000, time_limit=5.0)
+    adaptive = DeePC(data, _config(**kw))
+    monkeypatch.setattr(deepc_mod, "RHO_UPDATE_SHARE", 0.0)  # every setup counts as slow
+    fixed = DeePC(data, _config(**kw))
+    a, b = adaptive.solve(u_ini, y_ini, r), fixed.solve(u_ini, y_ini, r)
+    assert adaptive.adaptive_rho and a.info["adaptive_rho"] and a.info["rho_updates"] > 0
+    assert not fixed.adaptive_rho and not fixed._solver.settings.adaptive_rho
+    assert not b.info["adaptive_rho"] and b.info["rho_updates"] == 0
+    assert a.ok and b.ok and abs(a.cost - b.cost) <= 1e-3 * a.cost
+    # without a deadline there is nothing to overrun: adaptive rho stays on
+    assert DeePC(data, _config(solver="osqp")).adaptive_rho
+
+
 def test_osqp_refinement_continues_a_loose_solve_to_the_tight_tolerance():
     """refine_eps: a solve that met the loose eps goes on from its iterate; the kept point is
     closer to the exact optimum than the loose one, and the loose settings are restored."""

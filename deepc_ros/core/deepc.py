@@ -93,6 +93,13 @@ PENALTY_VARIANT_CACHE = 16
 #: to the soft problem directly: on ill-conditioned data (4-DOF, Yp of numerical rank 11/20)
 #: the shortcut's extra rounds cost 2.3x the time for the same result (median 107 vs 47 ms).
 PENALTY_RETRY = 20
+#: OSQP under a deadline: adaptive rho is turned off when one refactorization of its KKT
+#: system (timed once at build) takes more than this share of the time limit, because each
+#: rho update refactors without checking the deadline. 0.2 of the pipeline's 45 ms bounds an
+#: overrun to 9 ms. Measured: the pipeline's own problems refactor in 1.0 ms (2-DOF) and
+#: 2.8 ms (4-DOF, c = 150): adaptive rho stays on; the benchmark's 4-DOF size (c = 401) takes
+#: 17 ms and its squared-rate p = 6 variant 61 ms (it overran the deadline by up to 59 ms).
+RHO_UPDATE_SHARE = 0.2
 
 _OSQP_STATUS = {
     osqp.SolverStatus.OSQP_SOLVED: "solved",
@@ -111,7 +118,9 @@ class DeePCConfig:
     u_min/u_max, y_min/y_max: scalar or per-channel vectors, physical units; None: no bound.
     lambda_y = math.inf imposes sigma = 0 (hard constraint of 4.7); a lambda of 0 drops its term.
     time_limit: seconds the solver may spend per call (None: no deadline); when reached the
-    call returns status 'time_limit' with the best (finite) iterate so far.
+    call returns status 'time_limit' with the best (finite) iterate so far. With 'osqp' and a
+    time_limit, rho stays fixed when one KKT refactorization (timed at build) takes more than
+    RHO_UPDATE_SHARE of it (``adaptive_rho``, ``refactor_time``; a rho update ignores it).
     solver: 'dense' (default) or 'osqp' (see the module docstring). max_iter, eps_abs,
     eps_rel, polish, warm_start and refine_eps configure OSQP only; the dense solver has fixed
     tolerances (qp_dense.CERT_TOL, qp_dense.IPM_TOL) and is deterministic.
@@ -729,8 +738,24 @@ class DeePC:
         )
         if cfg.time_limit:
             settings["time_limit"] = float(cfg.time_limit)
+        Pu = sp.triu(P, format="csc")
         self._solver = osqp.OSQP()
-        self._solver.setup(sp.triu(P, format="csc"), q0, A, self._l0, self._u0, **settings)
+        self._solver.setup(Pu, q0, A, self._l0, self._u0, **settings)
+        # A rho update refactors OSQP's KKT system, and OSQP checks its time limit only
+        # between iterations, so under a deadline one slow refactorization overruns it by that
+        # much (measured: 104 ms on a 45 ms deadline). Time one (same rho: the state is
+        # unchanged); if it is too slow, rho stays fixed.
+        self.refactor_time = 0.0
+        if cfg.time_limit:
+            t0 = time.perf_counter()
+            self._solver.update_settings(rho=self._solver.settings.rho)
+            self.refactor_time = time.perf_counter() - t0
+        self.adaptive_rho = not (
+            cfg.time_limit and self.refactor_time > RHO_UPDATE_SHARE * cfg.time_limit
+        )
+        if not self.adaptive_rho:
+            self._solver = osqp.OSQP()
+            self._solver.setup(Pu, q0, A, self._l0, self._u0, adaptive_rho=False, **settings)
         self._flags = dict(sigma=use_sigma, ts=use_ts, tg=use_tg, su=use_su, sa=use_sa)
 
     # --- per-step data -------------------------------------------------------------------
@@ -859,6 +884,7 @@ class DeePC:
             "rho": float(res.info.rho_estimate),
             "polished": int(res.info.status_polish) == 1,
             "rho_updates": int(res.info.rho_updates),
+            "adaptive_rho": self.adaptive_rho,
         }
 
     def _time_left(self, t0: float) -> float | None:

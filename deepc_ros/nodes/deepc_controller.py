@@ -46,7 +46,7 @@ from deepc_ros.core.control_loop import (
     LoopConfig,
     check_artifact,
 )
-from deepc_ros.core.deepc import DeePC, DeePCConfig
+from deepc_ros.core.deepc import RHO_UPDATE_SHARE, DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
 from deepc_ros.core.online import DEFAULT_EVERY, OnlineDeePC
 from deepc_ros.core.reference import CircleReference, TimedPath, output_horizon
@@ -317,9 +317,10 @@ class DeePCController(Node):
             if pairing is not None and pairing != s["pairing"]:
                 raise ValueError(f"artifact pairing is {pairing} but parameter is {s['pairing']}")
             cfg = DeePCConfig(**{k: s[k] for k in (*DEEPC_FIELDS, *self._solver_fields)})
-            solver = DeePC(data, cfg)
             if s["online.window"]:
                 solver = OnlineDeePC(data, cfg, s["online.window"], s["online.every"])
+            else:
+                solver = DeePC(data, cfg)
             loop_cfg = LoopConfig(
                 m=len(s["joints"]),
                 p=len(s["outputs"]),
@@ -358,6 +359,12 @@ class DeePCController(Node):
                 else ""
             )
         )
+        if getattr(solver, "adaptive_rho", True) is False:
+            self.get_logger().warning(
+                f"OSQP refactorization took {solver.refactor_time * 1e3:.1f} ms, more than "
+                f"{RHO_UPDATE_SHARE:.0%} of time_limit: adaptive rho is off (a rho update "
+                "refactors without checking the deadline)"
+            )
         return super().on_configure(state)
 
     def on_activate(self, state: State) -> TransitionCallbackReturn:
