@@ -117,11 +117,13 @@ _QUADRATIC = {
     "lambda_a": 1.0,
 }
 QUADRATIC_SETTINGS = {2: {**_QUADRATIC, "lambda_g": 3.0}, 4: {**_QUADRATIC, "lambda_g": 0.5}}
-#: With noise on top (T_ini 20 and the smoothing of NOISY_DEFAULTS stay): the slack of the
-#: noisy settings and more regularization. Eight 2-DOF scenarios at eta 0.02 (README), mean
-#: c_prec [m]: lambda_g 3 / 10 / 30 with lambda_y 3e3 0.24 (one diverges) / 0.129 / 0.123,
-#: lambda_g 10 with lambda_y 1e4 0.13 (six scenarios); (6.3)'s noisy defaults 0.150.
-QUADRATIC_NOISY = {"lambda_g": 30.0, "lambda_y": 3.0e3}
+#: With noise on top (T_ini 20 and the smoothing of NOISY_DEFAULTS stay): a softer fit to the
+#: noisy past window and more regularization. Eight 2-DOF scenarios at eta 0.02 (README), mean
+#: c_prec [m] without the online update: lambda_g 3 / 10 / 30 with lambda_y 3e3 0.24 (one
+#: diverges) / 0.129 / 0.123; with it (real nodes, 30 s): lambda_g 30 / lambda_y 3e3 0.111,
+#: lambda_g 10 / lambda_y 300 0.100 (ROS-free grid lambda_g 3-20 x lambda_y 50-300 over three
+#: noise realizations: 0.082-0.090 at lambda_g 10-20, 0.12 at 3-5); (6.3)'s noisy defaults 0.150.
+QUADRATIC_NOISY = {"lambda_g": 10.0, "lambda_y": 300.0}
 #: Scenario.problem: (6.3) itself, or the all-quadratic variant.
 PROBLEMS = ("thesis", "quadratic")
 #: Online data update (deepc_controller online.*, core/online.py) per problem: samples of the
