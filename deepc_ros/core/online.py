@@ -7,9 +7,9 @@ samples of the loop itself (the rows the loop passes as u_ini, y_ini, strung tog
 the artifact's columns and rebuilds the problem every `every` solves. The recorded data stay
 in the problem (they carry the excitation); the recent window adds the current operating
 region, which the linear predictor of the nonlinear arm fits best near where it is. Measured
-(README): 4-DOF c_prec 0.029 -> 0.011 m on the default circle, 0.26 -> 0.080 m on the fast
-large circle; a longer window (80-100 samples) destabilized the fast circles, so the window
-is short.
+(README): 4-DOF c_prec 0.029 -> 0.011 m on the default circle, 0.26 -> 0.075-0.12 m on the
+fast large circle (whose loop is sensitive to tiny changes); a longer window (80-100 samples)
+destabilized the fast circles, so the window is short.
 
 The rows are collected from the calls themselves: consecutive calls overlap by t_ini - 1
 rows; when they do not (a history restart, ticks without a solve), collection starts again
