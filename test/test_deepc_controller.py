@@ -532,6 +532,28 @@ def test_online_window_wraps_the_solver_for_online_data_updates(ctx, artifact):
         node.destroy_node()
 
 
+def test_osqp_with_a_deadline_shorter_than_a_refactorization_fixes_rho_and_says_so(
+    ctx, artifact
+):
+    """A rho update would overrun a deadline this short: configure fixes rho and warns."""
+    params = _params(controller_params(artifact, solver="osqp", time_limit=1.0e-6))
+    node = DeePCController(context=ctx, parameter_overrides=params)
+    said = []
+
+    class Log:
+        def __getattr__(self, level):
+            return lambda msg, **_: said.append((level, msg))
+
+    node.get_logger = Log
+    try:
+        assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
+        assert node.solver.adaptive_rho is False and node.solver.refactor_time > 0
+        warned = [m for lvl, m in said if lvl == "warning" and "adaptive rho is off" in m]
+        assert len(warned) == 1 and "refactorization took" in warned[0]
+    finally:
+        node.destroy_node()
+
+
 # -------------------------------------------------------------- ROS: closed loop
 @pytest.mark.ros
 @pytest.mark.slow

@@ -128,14 +128,15 @@ def test_osqp_polishes_only_without_a_deadline():
 
 
 def test_osqp_keeps_rho_fixed_when_a_refactorization_could_overrun_the_deadline(monkeypatch):
-    """A rho update refactors the KKT system without checking the deadline: when one setup
-    takes more than RHO_UPDATE_SHARE of the time limit, rho stays fixed (and says so)."""
+    """A rho update refactors the KKT system without checking the deadline: when one
+    refactorization takes more than RHO_UPDATE_SHARE of the time limit, rho stays fixed (and
+    says so)."""
     import deepc_ros.core.deepc as deepc_mod
 
     data, u_ini, y_ini, r = _lti_instance(3)
     kw = dict(solver="osqp", max_iter=100000, time_limit=5.0)
     adaptive = DeePC(data, _config(**kw))
-    monkeypatch.setattr(deepc_mod, "RHO_UPDATE_SHARE", 0.0)  # every setup counts as slow
+    monkeypatch.setattr(deepc_mod, "RHO_UPDATE_SHARE", 0.0)  # any refactorization is slow
     fixed = DeePC(data, _config(**kw))
     a, b = adaptive.solve(u_ini, y_ini, r), fixed.solve(u_ini, y_ini, r)
     assert adaptive.adaptive_rho and a.info["adaptive_rho"] and a.info["rho_updates"] > 0
