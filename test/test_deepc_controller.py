@@ -532,9 +532,7 @@ def test_online_window_wraps_the_solver_for_online_data_updates(ctx, artifact):
         node.destroy_node()
 
 
-def test_osqp_with_a_deadline_shorter_than_a_refactorization_fixes_rho_and_says_so(
-    ctx, artifact
-):
+def test_osqp_deadline_below_a_refactorization_fixes_rho_and_warns(ctx, artifact):
     """A rho update would overrun a deadline this short: configure fixes rho and warns."""
     params = _params(controller_params(artifact, solver="osqp", time_limit=1.0e-6))
     node = DeePCController(context=ctx, parameter_overrides=params)
