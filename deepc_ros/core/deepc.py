@@ -267,6 +267,14 @@ def _bound(b, dim: int, name: str, default: float) -> np.ndarray:
     return a
 
 
+def _differences(n: int, m: int, p: int) -> tuple[np.ndarray, np.ndarray]:
+    """The rate operators over the horizon: Du (n m, n m), rows du_k = u_k - u_{k-1} (u_{-1}
+    enters as an offset), and Da ((n - 1) p, n p), rows y_{k-1} - 2 y_k + y_{k+1}."""
+    Du = np.kron(np.eye(n) - np.eye(n, k=-1), np.eye(m))
+    D2 = (np.eye(n, k=-1) - 2.0 * np.eye(n) + np.eye(n, k=1))[: n - 1]
+    return Du, np.kron(D2, np.eye(p))
+
+
 def _solve_until(var: dict, v: QPVectors, deadline) -> QPResult:
     """Solve a condensed variant with the time left until `deadline` (None: none).
 
@@ -333,10 +341,8 @@ class DeePC:
         (lambda_a / dt^4) ||Da y - e_a||^2, with the offsets e_u, e_a from u_ini[-1] and
         y_ini[-1] (``_rate_linear``). Returns the operators, weights and Hessian blocks.
         """
-        cfg, n, m, p = self.config, self.config.n, self.m, self.p
-        Du = np.kron(np.eye(n) - np.eye(n, k=-1), np.eye(m))
-        D2 = (np.eye(n, k=-1) - 2.0 * np.eye(n) + np.eye(n, k=1))[: n - 1]
-        Da = np.kron(D2, np.eye(p))
+        cfg, n = self.config, self.config.n
+        Du, Da = _differences(n, self.m, self.p)
         wu, wa = cfg.lambda_u, cfg.lambda_a / cfg.dt**4 if n >= 2 else 0.0
         return dict(Du=Du, Da=Da, wu=wu, wa=wa, Puu=2.0 * wu * Du.T @ Du, Pyy=2.0 * wa * Da.T @ Da)
 
@@ -432,8 +438,8 @@ class DeePC:
         if self._rates is not None:  # squared rates: quadratic in u and y
             P[iu, iu] += self._rates["Puu"]
             P[iy, iy] += self._rates["Pyy"]
+        Du, Da = _differences(n, m, p)
         if cfg.lambda_u > 0 and self._rates is None:  # lambda_u ||u_k - u_{k-1}||_inf
-            Du = np.kron(np.eye(n) - np.eye(n, k=-1), np.eye(m))
             Au = np.zeros((nu_, rf))
             Au[:, iu] = Du
             A_rows.append(Au)
@@ -442,9 +448,8 @@ class DeePC:
             ng += n
             b_parts.append(("du", nu_))
         if cfg.lambda_a > 0 and n >= 2 and self._rates is None:  # lambda_a ||a_k||_inf
-            D2 = (np.eye(n, k=-1) - 2.0 * np.eye(n) + np.eye(n, k=1))[: n - 1]
             Aa = np.zeros(((n - 1) * p, rf))
-            Aa[:, iy] = np.kron(D2, np.eye(p))
+            Aa[:, iy] = Da
             A_rows.append(Aa)
             grp.append(ng + np.repeat(np.arange(n - 1), p))
             lam.append(np.full(n - 1, cfg.lambda_a / cfg.dt**2))
@@ -690,15 +695,13 @@ class DeePC:
             add("ts_lo", cols("sigma", I(t * p)) + cols("ts", I(t * p)), 0.0, np.inf)
         # sum_k lambda_u ||du_k||_inf: -s_k <= du_k,i <= s_k.
         if use_su:
-            D = sp.kron(sp.eye(n) - sp.eye(n, k=-1), sp.eye(m))
+            D = sp.csr_matrix(_differences(n, m, p)[0])
             S = sp.kron(sp.eye(n), np.ones((m, 1)))
             add("su_hi", cols("u", D) - cols("su", S), -np.inf, 0.0)
             add("su_lo", cols("u", D) + cols("su", S), 0.0, np.inf)
         # sum_k lambda_a ||a_k||_inf with dt^2 a_k = second difference of y.
         if use_sa:
-            diff2 = sp.diags([1.0, -2.0, 1.0], [-1, 0, 1], shape=(n, n)).tolil()
-            diff2 = sp.csr_matrix(diff2[: n - 1])  # row k: y_{k-1} - 2 y_k + y_{k+1}
-            Dy = sp.kron(diff2, sp.eye(p))
+            Dy = sp.csr_matrix(_differences(n, m, p)[1])
             S = sp.kron(sp.eye(n - 1), np.ones((p, 1))) * cfg.dt**2
             add("sa_hi", cols("y", Dy) - cols("sa", S), -np.inf, 0.0)
             add("sa_lo", cols("y", Dy) + cols("sa", S), 0.0, np.inf)

@@ -15,7 +15,7 @@ import json
 import math
 import zipfile
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from datetime import UTC, datetime
 from pathlib import Path
 
@@ -259,16 +259,12 @@ class HankelData:
         Hu, Hy = block_hankel(u, L), block_hankel(y, L)
         k_u, k_y = self.t_ini * self.m, self.t_ini * self.p
         lengths = self.window_lengths + (u.shape[0],) if self.window_lengths else ()
-        return HankelData(
+        return replace(
+            self,
             Up=np.hstack([self.Up, Hu[:k_u]]),
             Uf=np.hstack([self.Uf, Hu[k_u:]]),
             Yp=np.hstack([self.Yp, Hy[:k_y]]),
             Yf=np.hstack([self.Yf, Hy[k_y:]]),
-            t_ini=self.t_ini,
-            n=self.n,
-            dt=self.dt,
-            input_names=self.input_names,
-            output_names=self.output_names,
             window_lengths=lengths,
             meta=dict(self.meta),
         )

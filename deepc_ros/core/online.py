@@ -30,6 +30,14 @@ from deepc_ros.core.hankel import HankelData
 DEFAULT_EVERY = 5
 
 
+def window_problem(window: int, t_ini: int, n: int) -> str | None:
+    """What is wrong with an online window setting (0 = off), for the caller to prefix with
+    its parameter's name; None when it is fine."""
+    if window and window < t_ini + n:
+        return f"must be 0 (off) or >= t_ini + n = {t_ini + n}, got {window}"
+    return None
+
+
 class OnlineDeePC:
     """`DeePC` (same solve/reset API) whose data grow by the loop's latest `window` samples.
 

@@ -48,7 +48,7 @@ from deepc_ros.core.control_loop import (
 )
 from deepc_ros.core.deepc import RHO_UPDATE_SHARE, DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
-from deepc_ros.core.online import DEFAULT_EVERY, OnlineDeePC
+from deepc_ros.core.online import DEFAULT_EVERY, OnlineDeePC, window_problem
 from deepc_ros.core.reference import CircleReference, TimedPath, output_horizon
 from deepc_ros.nodes.common import (
     COMMAND_FORMATS,
@@ -281,11 +281,9 @@ class DeePCController(Node):
         s["joints"], s["outputs"] = joints, outputs
         s["hold"] = _hold(s, joints)
         window, every = int(s["online.window"]), int(s["online.every"])
-        if window and window < int(s["t_ini"]) + int(s["n"]):
-            raise ValueError(
-                f"parameter 'online.window' must be 0 (off) or >= t_ini + n = "
-                f"{int(s['t_ini']) + int(s['n'])}, got {window}"
-            )
+        problem = window_problem(window, int(s["t_ini"]), int(s["n"]))
+        if problem:
+            raise ValueError(f"parameter 'online.window' {problem}")
         if every < 1:
             raise ValueError(f"parameter 'online.every' must be >= 1, got {every}")
         if s["reference.type"] == "circle":  # check now, not at the first tick

@@ -29,7 +29,7 @@ import numpy as np
 from deepc_ros.core import metrics
 from deepc_ros.core.channels import ACTIVE_JOINTS, POINT_NAMES
 from deepc_ros.core.deepc import GOOD_STATUSES
-from deepc_ros.core.online import DEFAULT_EVERY
+from deepc_ros.core.online import DEFAULT_EVERY, window_problem
 from deepc_ros.core.reference import CircleReference
 from deepc_ros.sim.m545 import (
     RECOMMENDED_CIRCLE,
@@ -133,8 +133,9 @@ PROBLEMS = ("thesis", "quadratic")
 #: R 0.4 m / 15 s and 4-DOF seeds 0/2, R 0.8 m / 30 s, centre (6, 0)): off 0.041; window 40 /
 #: 45 / 50 / 60 / 80 every 10 ticks 0.026 / 0.022 / 0.022 / 0.025 / 0.037 (80: the fast 2-DOF
 #: circle 0.12); 45 every 20 0.026; every 5 better than 10 with the weights above. With (6.3)
-#: and OSQP inside 45 ms it is mixed (4-DOF seeds 0/1: 0.033 / 0.035 -> 0.100 / 0.021 m), so
-#: off there.
+#: and OSQP inside 45 ms it is mixed (4-DOF seeds 0/1: 0.033 / 0.035 -> 0.100 / 0.021 m), and
+#: with exact (dense) solves worse (default circle 0.060 -> 0.068, R 0.8 m / 15 s 0.12 -> 0.20
+#: m), so off there.
 #: As appended columns, so the window follows T_ini + N (16 columns: 45 samples at T_ini 10,
 #: N 20; 55 with the noisy T_ini 20).
 ONLINE_COLUMNS = {"thesis": 0, "quadratic": 16}
@@ -246,11 +247,9 @@ def validate(sc: Scenario) -> None:
     if sc.problem not in PROBLEMS:
         raise PipelineError(f"--problem must be one of {', '.join(PROBLEMS)}, got {sc.problem!r}")
     cp = sc.controller_params()
-    window, need = cp["online.window"], int(cp["t_ini"]) + int(cp["n"])
-    if window and window < need:
-        raise PipelineError(
-            f"--online-window must be 0 (off) or >= t_ini + n = {need}, got {window}"
-        )
+    problem = window_problem(cp["online.window"], int(cp["t_ini"]), int(cp["n"]))
+    if problem:
+        raise PipelineError(f"--online-window {problem}")
     for name in ("radius", "period", "duration", "collect_duration"):
         v = getattr(sc, name)
         if not (math.isfinite(v) and v > 0):

@@ -69,6 +69,8 @@ def _floats(text: str) -> list[float]:
 
 
 def make_parser() -> argparse.ArgumentParser:
+    from deepc_ros.tools.pipeline import PROBLEMS
+
     p = _Parser(prog=PROG, description=__doc__.split("\n")[0])
     sub = p.add_subparsers(dest="mode", required=True, parser_class=_Parser)
     for name in ("procedure", "optuna"):
@@ -87,7 +89,7 @@ def make_parser() -> argparse.ArgumentParser:
         s.add_argument("--quiet", action="store_true", help="no progress bars")
         s.add_argument(
             "--problem",
-            choices=("thesis", "quadratic"),
+            choices=PROBLEMS,
             default="thesis",
             help="tune (6.3) or the all-quadratic variant with the online update (README)",
         )
