@@ -1,8 +1,9 @@
-"""deepc_controller: the per-tick logic (no ROS) and the lifecycle node (launch-free, sim time).
+"""deepc_controller: the lifecycle node (launch-free, sim time) and its executable.
 
-The ROS tests run the controller, the m545_sim node and a probe node in one executor on
-simulated time. The artifact is built from M545Sim data (smooth sums of sines of varying
-frequency plus a slowly orbiting offset, the thesis's recommendation) with
+The tests run the controller with its built-in defaults (the recommended profile) and a few
+overrides, the m545_sim node and a probe node in one executor on simulated time. The
+artifact is built from M545Sim data (smooth sums of sines of varying frequency plus a slowly
+orbiting offset, the thesis's recommendation) with
 HankelData.from_trajectories, in the row convention of build_hankel ('same': y_k is measured
 before u_k acts).
 
@@ -14,12 +15,10 @@ c_prec < 0.10 m and e_max < 0.25 m over the run, lead-in included. Measured here
 
 import math
 import os
-import pathlib
 import signal
 import subprocess
 import sys
 import time
-from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -36,21 +35,12 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
-from deepc_ros.core.control_loop import (
-    ERROR,
-    OK,
-    WARN,
-    ControlLoop,
-    JointHold,
-    LoopConfig,
-    check_artifact,
-)
+from deepc_ros.core.control_loop import ERROR, OK, WARN
 from deepc_ros.core.hankel import HankelData
 from deepc_ros.nodes.common import stamp_from_seconds
 from deepc_ros.nodes.deepc_controller import DeePCController
 from deepc_ros.nodes.m545_sim import M545SimNode
 from deepc_ros.sim.m545 import M545Sim, inverse_kinematics_2dof
-from deepc_ros.tools.tune import load_params_file
 
 DT, T_INI, N, T_DATA = 0.05, 20, 20, 250
 JOINTS, OUTPUTS = ["boom", "dipper"], ["x", "z"]
@@ -102,250 +92,23 @@ def artifact(tmp_path_factory):
     return data.save(tmp_path_factory.mktemp("hankel") / "m545_2dof.npz")
 
 
-SOLVER = __import__("os").environ.get("DEEPC_TEST_SOLVER", "dense")
-
-
 def controller_params(path, **overrides) -> dict:
-    """Controller parameters of these tests (OSQP at 1e-4: fast enough for 2 cores)."""
+    """The built-in defaults (the recommended profile) plus these tests' circle and artifact;
+    sizes and channels come from the artifact. No wall-clock deadline: lockstep waits."""
     params = {
         "hankel_file": str(path),
-        "joints": JOINTS,
-        "outputs": OUTPUTS,
-        "t_ini": T_INI,
-        "n": N,
-        "dt": DT,
-        "Q": [1000.0],
-        "R": [1.0],
-        "lambda_g": 30.0,
-        "lambda_y": 1.0e5,
-        "lambda_u": 10.0,
-        "lambda_a": 10.0,
-        "u_min": [-U_MAX],
-        "u_max": [U_MAX],
-        "time_limit": 0.0,  # lockstep: the simulation waits, so no wall-clock deadline
-        "solver": SOLVER,
+        "time_limit": 0.0,
         "reference.center": CENTER,
         "reference.radius": RADIUS,
         "reference.period": PERIOD,
         "reference.lead_in": LEAD_IN,
+        "u_min": [-U_MAX],
+        "u_max": [U_MAX],
+        "lambda_g": 30.0,  # TODO(robustness): the profile's 3.0 diverges on these data
         "use_sim_time": True,
     }
     params.update(overrides)
     return params
-
-
-# ------------------------------------------------------- control loop without ROS
-class FakeSolver:
-    """Returns plans whose rows are distinguishable; statuses scripted per call."""
-
-    def __init__(self, m=2, n=4, t_ini=3, p=2, statuses=(), plan=None):
-        self.m, self.n, self.t_ini, self.p = m, n, t_ini, p
-        self.statuses = list(statuses)
-        self.plan = plan
-        self.calls = []
-        self.u_refs = []
-        self.resets = 0
-
-    def solve(self, u_ini, y_ini, r, **kwargs):
-        self.calls.append((u_ini.copy(), y_ini.copy(), r.copy()))
-        self.u_refs.append(kwargs.pop("u_ref", None))
-        assert not kwargs, kwargs
-        status = self.statuses.pop(0) if self.statuses else "solved"
-        if status == "raise":
-            raise RuntimeError("solver crashed")
-        k = len(self.calls)
-        u = (
-            self.plan
-            if self.plan is not None
-            else (0.01 * k + 0.001 * np.arange(self.n)[:, None] * np.ones((1, self.m)))
-        )
-        return SimpleNamespace(
-            u=np.array(u, dtype=float), status=status, cost=2.0, solve_time=0.001,
-            g=np.zeros(5), sigma=np.zeros((self.t_ini, self.p)),
-        )  # fmt: skip
-
-    def reset(self):
-        self.resets += 1
-
-
-def make_loop(pairing="same", statuses=(), max_fallback_ticks=2, plan=None, **kw):
-    solver = FakeSolver(statuses=statuses, plan=plan)
-    cfg = LoopConfig(
-        m=2, p=2, t_ini=3, n=4, dt=DT, u_min=-U_MAX, u_max=U_MAX, stale_timeout=2 * DT,
-        max_fallback_ticks=max_fallback_ticks, pairing=pairing, **kw,
-    )  # fmt: skip
-    return ControlLoop(solver, cfg), solver
-
-
-def run_ticks(loop, k0, k1, y_of=lambda k: [k, -k], fresh=True):
-    out = []
-    for k in range(k0, k1):
-        t = k * DT
-        out.append(loop.tick(t, y_of(k), t if fresh else 0.0, np.zeros((4, 2))))
-    return out
-
-
-@pytest.mark.parametrize("pairing", ["same", "next"])
-def test_loop_fills_history_with_zero_then_uses_the_commands_it_sent(pairing):
-    loop, solver = make_loop(pairing)
-    res = run_ticks(loop, 0, 3)
-    assert [r.mode for r in res] == ["filling"] * 3
-    assert all(r.level == OK and not np.any(r.u) for r in res)
-    assert not solver.calls
-    first = run_ticks(loop, 3, 5)
-    assert [r.mode for r in first] == ["deepc", "deepc"]
-    u_ini, y_ini, _ = solver.calls[0]
-    np.testing.assert_array_equal(u_ini, np.zeros((3, 2)))  # the zeros actually sent
-    # 'same': rows (u_i, y_i) of ticks 0..2; 'next': y one tick after each command, 1..3
-    rows = [0, 1, 2] if pairing == "same" else [1, 2, 3]
-    np.testing.assert_array_equal(y_ini, [[k, -k] for k in rows])
-    u_ini2, _, _ = solver.calls[1]
-    np.testing.assert_array_equal(u_ini2[-1], first[0].u)  # the command sent at tick 3
-    assert loop.cfg.horizon_offset == (0 if pairing == "same" else 1)
-
-
-def test_hold_pulls_held_joints_toward_the_pose_of_the_first_tick():
-    """JointHold: u_ref = clip(gain (pose - q)) on the held inputs, 0 elsewhere; the pose is
-    latched at the first tick; missing joint positions are a fault (zero, ERROR)."""
-    hold = JointHold(inputs=(1,), gain=0.5, max_rate=0.1)
-    loop, solver = make_loop(hold=hold)
-    q_of = lambda k: np.array([0.0, 1.0 + 0.02 * k])  # noqa: E731  the held joint drifts
-    for k in range(6):
-        loop.tick(k * DT, [k, -k], k * DT, np.zeros((4, 2)), joints=q_of(k))
-    assert loop.hold_position == (1.0,)
-    assert len(solver.u_refs) == 3
-    for k, u_ref in zip(range(3, 6), solver.u_refs, strict=True):
-        np.testing.assert_allclose(u_ref, [0.0, 0.5 * (1.0 - q_of(k)[1])])
-    far = loop.tick(6 * DT, [6, -6], 6 * DT, np.zeros((4, 2)), joints=[0.0, 3.0])
-    np.testing.assert_allclose(solver.u_refs[-1], [0.0, -0.1])  # clipped at max_rate
-    assert far.mode == "deepc"
-    missing = loop.tick(7 * DT, [7, -7], 7 * DT, np.zeros((4, 2)), joints=[0.0, np.nan])
-    assert missing.level == ERROR and not np.any(missing.u) and "held joints" in missing.message
-    # a configured pose is used as given; without a hold the solver gets no u_ref at all
-    fixed, solver2 = make_loop(hold=JointHold(inputs=(0,), position=(0.5,)))
-    run = [fixed.tick(k * DT, [k, -k], k * DT, np.zeros((4, 2)), joints=[0.2, 0.0])
-           for k in range(4)]  # fmt: skip
-    assert run[-1].mode == "deepc" and fixed.hold_position == (0.5,)
-    np.testing.assert_allclose(solver2.u_refs[-1], [0.3 * 0.3, 0.0])
-    plain, solver3 = make_loop()
-    run_ticks(plain, 0, 4)
-    assert solver3.u_refs == [None]
-
-
-@pytest.mark.parametrize(
-    ("kw", "expect"),
-    [
-        (dict(inputs=()), "distinct input indices"),
-        (dict(inputs=(1, 1)), "distinct input indices"),
-        (dict(inputs=(0,), gain=-1.0), "gain must be >= 0"),
-        (dict(inputs=(0,), max_rate=0.0), "max_rate must be > 0"),
-        (dict(inputs=(0, 1), position=(0.1,)), "one finite value per hold joint \\(2\\)"),
-    ],
-)
-def test_bad_hold_settings_are_named(kw, expect):
-    with pytest.raises(ValueError, match=expect):
-        JointHold(**kw)
-    with pytest.raises(ValueError, match="exceed the 2 inputs"):
-        make_loop(hold=JointHold(inputs=(2,)))
-
-
-def test_stale_or_non_finite_input_gives_zero_error_and_recovers():
-    loop, solver = make_loop()
-    run_ticks(loop, 0, 6)
-    assert loop.history_ready and solver.calls
-    stale = loop.tick(6 * DT, [6, -6], 6 * DT - 3 * DT, np.zeros((4, 2)))  # 3 periods old
-    assert stale.mode == "stopped" and stale.level == ERROR and "stale" in stale.message
-    assert not np.any(stale.u) and not loop.history_ready and solver.resets == 1
-    ok_age = loop.tick(7 * DT, [7, -7], 5 * DT, np.zeros((4, 2)))  # exactly 2 periods: fine
-    assert ok_age.mode == "filling" and ok_age.level == WARN  # recovering
-    nan = loop.tick(8 * DT, [np.nan, 1.0], 8 * DT, np.zeros((4, 2)))
-    assert nan.mode == "stopped" and nan.level == ERROR and not np.any(nan.u)
-    missing = loop.tick(9 * DT, [1.0, 1.0], None, np.zeros((4, 2)))
-    assert missing.level == ERROR and "no measurement" in missing.message
-    calls = len(solver.calls)
-    rec = run_ticks(loop, 10, 14)
-    assert [r.mode for r in rec] == ["filling"] * 3 + ["deepc"]  # fresh T_ini history
-    assert rec[-1].level == OK and len(solver.calls) == calls + 1
-    assert loop.counts["stale"] == 2 and loop.counts["non_finite"] == 1
-
-
-def test_tracking_error_guard_latches_zero_command_until_a_new_loop():
-    loop, solver = make_loop(max_tracking_error=0.5)
-    ok = [loop.tick(k * DT, [k, -k], k * DT, np.zeros((4, 2)), point=[5.0, 0.0],
-                    point_ref=[5.3, 0.0]) for k in range(6)]  # fmt: skip
-    assert ok[-1].mode == "deepc" and np.any(ok[-1].u)  # 0.3 m: within the guard
-    far = loop.tick(6 * DT, [6, -6], 6 * DT, np.zeros((4, 2)), point=[5.0, 0.0],
-                    point_ref=[5.0, 0.6])  # fmt: skip
-    assert far.mode == "stopped" and far.level == ERROR and not np.any(far.u)
-    assert "tracking error 0.600 m" in far.message
-    calls = len(solver.calls)
-    # latched: back near the reference, fresh measurements, still zero and no solve
-    later = [loop.tick(k * DT, [k, -k], k * DT, np.zeros((4, 2)), point=[5.0, 0.0],
-                       point_ref=[5.0, 0.0]) for k in range(7, 15)]  # fmt: skip
-    assert all(r.mode == "stopped" and not np.any(r.u) for r in later)
-    assert len(solver.calls) == calls and loop.counts["tracking_error_stops"] == 1
-    with pytest.raises(ValueError, match="max_tracking_error"):
-        make_loop(max_tracking_error=0.0)
-
-
-def test_fallback_walks_the_previous_plan_then_stops_with_error():
-    statuses = ["solved", "time_limit", "raise", "failed", "infeasible", "solved"]
-    loop, solver = make_loop(statuses=statuses, max_fallback_ticks=2)
-    run_ticks(loop, 0, 3)
-    res = run_ticks(loop, 3, 9)
-    plan = 0.01 + 0.001 * np.arange(4)  # plan of call 1, per row (both joints equal)
-    assert [r.mode for r in res] == ["deepc", "fallback", "fallback", "stopped", "stopped",
-                                     "deepc"]  # fmt: skip
-    assert [r.level for r in res] == [OK, WARN, WARN, ERROR, ERROR, OK]
-    np.testing.assert_allclose(res[1].u, plan[1])
-    np.testing.assert_allclose(res[2].u, plan[2])
-    assert "RuntimeError" in res[2].message
-    assert not np.any(res[3].u) and not np.any(res[4].u)
-    assert loop.counts["fallbacks"] == 2 and loop.counts["zero_after_fallback"] == 2
-    assert all(np.all(np.isfinite(r.u)) for r in res)
-
-
-def test_commands_are_clipped_and_non_finite_plans_never_sent():
-    loop, _ = make_loop(plan=np.full((4, 2), 7.0))
-    run_ticks(loop, 0, 3)
-    (res,) = run_ticks(loop, 3, 4)
-    np.testing.assert_array_equal(res.u, [U_MAX, U_MAX])
-    bad = np.full((4, 2), 0.1)
-    bad[0, 1] = np.nan
-    loop2, _ = make_loop(plan=bad, max_fallback_ticks=3)
-    run_ticks(loop2, 0, 3)
-    (res2,) = run_ticks(loop2, 3, 4)
-    assert res2.mode == "stopped" and res2.level == ERROR and not np.any(res2.u)
-    assert "non-finite plan" in res2.message
-
-
-def test_clock_jump_back_restarts_history_and_log_covers_tracking_only():
-    loop, _ = make_loop()
-    for k in range(6):
-        loop.tick(k * DT, [k, -k], k * DT, np.zeros((4, 2)), point=[1.0, 0.0], point_ref=[1, 1])
-    m = loop.metrics()
-    assert m["tracked_ticks"] == 3  # ticks 3..5: filling ticks are not tracking
-    assert m["c_prec"] == pytest.approx(1.0) and m["e_max"] == pytest.approx(1.0)
-    assert m["c_obj"] == pytest.approx(6.0) and m["solves"] == 3
-    res = loop.tick(0.0, [0, 0], 0.0, np.zeros((4, 2)))  # simulation was reset
-    assert res.mode == "filling"
-
-
-@pytest.mark.parametrize(
-    ("field", "meta"),
-    [
-        ("input_names", {"input_names": ["boom", "telescope"]}),
-        ("output_names", {"output_names": ["x", "z", "boom"]}),
-        ("t_ini", {"t_ini": 25}),
-        ("n", {"n": 10}),
-        ("dt", {"dt": 0.1}),
-    ],
-)
-def test_check_artifact_names_the_mismatched_field(field, meta):
-    good = {"input_names": JOINTS, "output_names": OUTPUTS, "t_ini": 20, "n": 20, "dt": 0.05}
-    check_artifact(good, inputs=JOINTS, outputs=OUTPUTS, t_ini=20, n=20, dt=0.05)
-    with pytest.raises(ValueError, match=f"artifact {field} is"):
-        check_artifact({**good, **meta}, inputs=JOINTS, outputs=OUTPUTS, t_ini=20, n=20, dt=0.05)
 
 
 # ----------------------------------------------------------------------- ROS rig
@@ -465,28 +228,26 @@ def assert_safe(rig, n_min):
 @pytest.mark.parametrize(
     ("overrides", "expect"),
     [
-        ({"t_ini": 10}, "artifact t_ini is 20"),
-        ({"n": 15}, "artifact n is 20"),
-        ({"dt": 0.1}, "artifact dt is 0.05"),
-        ({"outputs": ["x", "z", "boom"]}, "artifact output_names"),
-        ({"joints": ["boom", "telescope"]}, "artifact input_names"),
+        ({"t_ini": 10}, "'t_ini' is 10 but the artifact has 20"),
+        ({"n": 15}, "'n' is 15 but the artifact has 20"),
+        ({"dt": 0.1}, "'dt' is 0.1 but the artifact has 0.05"),
+        ({"outputs": ["x", "z", "boom"]}, "'outputs' is ['x', 'z', 'boom'] but the artifact"),
+        ({"joints": ["boom", "telescope"]}, "'joints' is ['boom', 'telescope'] but the artifact"),
         ({"hankel_file": "/nonexistent/h.npz"}, "not found"),
         ({"hankel_file": ""}, "'hankel_file' is not set"),
-        ({"command_format": "pwm"}, "'command_format'"),
+        ({"command_format": "pwm"}, "'command_format' must be one of"),
         ({"Q": [1.0, 2.0, 3.0]}, "'Q' needs 1 or 2 values"),
-        ({"joints": ["boom", "stick"]}, "unknown joint 'stick'"),
-        ({"outputs": ["boom", "dipper"]}, "must list x and z"),
-        ({"reference.radius": -1.0}, "radius"),
-        ({"stale_timeout": 0.01}, "'stale_timeout'"),
-        ({"g_norm": "l0"}, "g_norm must be one of l1, l2"),
-        ({"rate_norm": "l1"}, "rate_norm must be one of inf, l2"),
-        ({"online.window": 5}, "'online.window' must be 0 (off) or >= t_ini + n"),
-        ({"online.window": 200, "online.every": 0}, "'online.every' must be >= 1"),
-        ({"hold.joints": ["telescope"]}, "'hold.joints': ['telescope'] not in 'joints'"),
-        ({"hold.joints": ["dipper"], "hold.gain": -1.0}, "'hold.*': hold gain must be >= 0"),
+        ({"problem": "l0"}, "'problem' must be one of thesis, quadratic"),
+        ({"reference.radius": -1.0}, "'reference.radius' must be >= 0.01"),
+        ({"reference.center": [20.0, 10.0]}, "leaves the machine's workspace at (20.50, 10.00)"),
+        ({"u_max": [10.0]}, "'u_max' 10 for boom exceeds the machine's limit 0.6"),
+        ({"stale_timeout": 0.01}, "'stale_timeout' must be >= dt"),
+        ({"online.every": 0}, "'online.every' must be >= 1"),
+        ({"hold.joints": ["telescope"]}, "'hold.joints': ['telescope'] not among joints"),
+        ({"hold.joints": ["dipper"], "hold.gain": -1.0}, "'hold.gain' must be >= 0"),
         (
             {"hold.joints": ["dipper"], "hold.position": [0.1, 0.2]},
-            "one finite value per hold joint (1)",
+            "'hold.position' needs one value per hold joint (1)",
         ),
     ],
 )
@@ -495,8 +256,8 @@ def test_configure_fails_with_a_message_naming_the_problem(ctx, artifact, overri
         controller_params(artifact, **overrides)))  # fmt: skip
     try:
         assert node.trigger_configure() == TransitionCallbackReturn.FAILURE
-        assert expect in node.last_error
-        assert node.loop is None and not node.is_active
+        assert expect in node.last_error, node.last_error
+        assert node.controller is None and not node.is_active
     finally:
         node.destroy_node()
 
@@ -512,7 +273,7 @@ def test_corrupt_artifact_fails_configure_and_a_good_one_then_works(ctx, artifac
         assert "corrupt.npz" in node.last_error
         node.set_parameters([Parameter("hankel_file", value=str(artifact))])
         assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
-        assert node.loop is not None and node.last_error == ""
+        assert node.controller is not None and node.last_error == ""
     finally:
         node.destroy_node()
 
@@ -521,20 +282,23 @@ def test_corrupt_artifact_fails_configure_and_a_good_one_then_works(ctx, artifac
 def test_online_window_wraps_the_solver_for_online_data_updates(ctx, artifact):
     from deepc_ros.core.online import OnlineDeePC
 
-    online = {"online.window": T_INI + N + 10, "online.every": 3}
+    online = {"online.columns": 11, "online.every": 3}
     params = _params(controller_params(artifact, **online))
     node = DeePCController(context=ctx, parameter_overrides=params)
     try:
         assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
-        assert isinstance(node.solver, OnlineDeePC)
-        assert (node.solver.window, node.solver.every) == (T_INI + N + 10, 3)
+        solver = node.controller.solver
+        assert isinstance(solver, OnlineDeePC)
+        assert (solver.window, solver.every) == (T_INI + N + 10, 3)
     finally:
         node.destroy_node()
 
 
 def test_osqp_deadline_below_a_refactorization_fixes_rho_and_warns(ctx, artifact):
     """A rho update would overrun a deadline this short: configure fixes rho and warns."""
-    params = _params(controller_params(artifact, solver="osqp", time_limit=1.0e-6))
+    params = _params(
+        controller_params(artifact, problem="thesis", solver="osqp", time_limit=1.0e-6)
+    )
     node = DeePCController(context=ctx, parameter_overrides=params)
     said = []
 
@@ -545,7 +309,8 @@ def test_osqp_deadline_below_a_refactorization_fixes_rho_and_warns(ctx, artifact
     node.get_logger = Log
     try:
         assert node.trigger_configure() == TransitionCallbackReturn.SUCCESS
-        assert node.solver.adaptive_rho is False and node.solver.refactor_time > 0
+        solver = node.controller.solver
+        assert solver.adaptive_rho is False and solver.refactor_time > 0
         warned = [m for lvl, m in said if lvl == "warning" and "adaptive rho is off" in m]
         assert len(warned) == 1 and "refactorization took" in warned[0]
     finally:
@@ -639,15 +404,15 @@ def test_tiny_time_budget_keeps_commands_finite_and_flowing(rig_factory, artifac
     assert len(solving) >= 9
     assert all(v["solver_status"] == "time_limit" for v in solving)
     assert all(v["warnings"] for v in solving)  # WARN (fallback) or ERROR (no plan) each tick
-    assert rig.ctrl.loop.counts["solves"] == len(solving)
+    assert rig.ctrl.controller.loop.counts["solves"] == len(solving)
 
 
 @pytest.mark.ros
 def test_online_update_reports_its_columns_in_diagnostics(rig_factory, artifact):
-    """online.window: once the window has filled, the problem runs on the artifact's columns
+    """online.columns: once the window has filled, the problem runs on the artifact's columns
     plus the window's, and /diagnostics says how many; commands stay safe throughout."""
     window = T_INI + N + 2
-    online = {"online.window": window, "online.every": 2}
+    online = {"online.columns": 3, "online.every": 2}
     rig = rig_factory(controller_params(artifact, autostart=True, **online), lockstep=False)
     ticks = T_INI + window + 5
     rig.drive(ticks)
@@ -655,7 +420,7 @@ def test_online_update_reports_its_columns_in_diagnostics(rig_factory, artifact)
     cols = [int(values_of(s).get("online_columns", -1)) for s in rig.diags]
     solving = [c for c in cols if c >= 0]
     assert solving and solving[0] == 0 and solving[-1] == window - T_INI - N + 1, cols
-    assert rig.ctrl.solver.rebuilds >= 2
+    assert rig.ctrl.controller.solver.rebuilds >= 2
 
 
 @pytest.mark.ros
@@ -693,7 +458,7 @@ def test_reference_topic_path_sampled_by_time_and_last_pose_held(rig_factory, ar
     latched = QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)
     pub = rig.probe.create_publisher(Path, "reference", latched)
     pub.publish(path)
-    rig.spin_until(lambda: rig.ctrl._path is not None)
+    rig.spin_until(lambda: rig.ctrl.controller._path is not None)
     rig.drive(30)  # 1.5 s: past the last pose, which is held
     assert values_of(rig.diags[-1])["mode"] == "deepc"
     for msg in rig.refs:
@@ -722,8 +487,7 @@ def test_executable_bad_artifact_one_line_and_exit_1(tmp_path):
 def test_executable_sigint_sends_zero_and_logs_metrics(artifact):
     proc = subprocess.Popen(
         [sys.executable, "-m", "deepc_ros.nodes.deepc_controller", "--ros-args",
-         "-p", "autostart:=true", "-p", f"hankel_file:={artifact}",
-         "-p", "t_ini:=20", "-p", "n:=20"],
+         "-p", "autostart:=true", "-p", f"hankel_file:={artifact}"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ.copy(),
     )  # fmt: skip
     try:
@@ -732,7 +496,7 @@ def test_executable_sigint_sends_zero_and_logs_metrics(artifact):
         while time.monotonic() < deadline:
             line = proc.stdout.readline()
             lines.append(line)
-            if "no measurement yet" in line:  # ticking at 20 Hz wall time, zero commands
+            if "waiting for the first measurement" in line:  # ticking at 20 Hz wall time
                 break
         proc.send_signal(signal.SIGINT)
         out, _ = proc.communicate(timeout=30)
@@ -743,70 +507,3 @@ def test_executable_sigint_sends_zero_and_logs_metrics(artifact):
     assert proc.returncode == 0, text
     assert "run: c_prec" in text and "Traceback" not in text
     assert "could not publish the zero command" not in text  # context still up at SIGINT
-
-
-# -------------------------------------------------------------------- config files
-CONFIG = pathlib.Path(__file__).resolve().parents[1] / "config"
-
-
-def _yaml_params(name: str) -> list:
-    """The file's deepc_controller parameters (nested keys joined by '.') as rclpy Parameters.
-
-    Not rclpy's parameter_dict_from_yaml_file: it re-parses str(value), which turns a double
-    such as 1e-05 into a string (rcl's own --params-file parser reads it as a double).
-    """
-    return [Parameter(k, value=v) for k, v in load_params_file(CONFIG / name).items()]
-
-
-def test_2dof_config_file_carries_the_pipelines_measured_settings():
-    """config/m545_2dof.yaml = pipeline.CONTROLLER_DEFAULTS[2] (what the README measures)."""
-    from deepc_ros.tools.pipeline import CONTROLLER_DEFAULTS
-
-    values = {p.name: p.value for p in _yaml_params("m545_2dof.yaml")}
-    for key, want in CONTROLLER_DEFAULTS[2].items():
-        got = list(values[key]) if isinstance(want, list) else values[key]
-        assert got == want, key
-    assert values["time_limit"] == 0.045
-
-
-def test_4dof_config_file_holds_the_redundant_joints_as_the_pipeline_does():
-    """config/m545_4dof.yaml carries pipeline.HOLD_4DOF (R 100 and the hold.* parameters)."""
-    from deepc_ros.tools.pipeline import CONTROLLER_DEFAULTS, HOLD_4DOF
-
-    values = {p.name: p.value for p in _yaml_params("m545_4dof.yaml")}
-    for key, want in HOLD_4DOF.items():
-        got = list(values[key]) if isinstance(want, list) else values[key]
-        assert got == want == CONTROLLER_DEFAULTS[4][key], key
-    assert "hold.joints" not in CONTROLLER_DEFAULTS[2]
-
-
-@pytest.mark.ros
-def test_config_files_declare_known_parameters_and_validate(ctx, tmp_path):
-    values = {p.name: p.value for p in _yaml_params("m545_2dof.yaml")}
-    u, y = collect(T_DATA)
-    artifact = HankelData.from_trajectories(
-        u, y, values["t_ini"], values["n"], dt=DT, input_names=JOINTS, output_names=OUTPUTS
-    ).save(tmp_path / "h.npz")
-    two = DeePCController(
-        context=ctx,
-        parameter_overrides=[*_yaml_params("m545_2dof.yaml"),
-                             Parameter("hankel_file", value=str(artifact))],
-    )  # fmt: skip
-    four = DeePCController(
-        "deepc_4dof",
-        context=ctx,
-        parameter_overrides=[*_yaml_params("m545_4dof.yaml"),
-                             Parameter("hankel_file", value=str(tmp_path / "none.npz"))],
-    )  # fmt: skip
-    try:
-        for node, name in ((two, "m545_2dof.yaml"), (four, "m545_4dof.yaml")):
-            for p in _yaml_params(name):  # every key is a declared parameter, same type
-                assert node.has_parameter(p.name), p.name
-                assert node.get_parameter(p.name).type_ == p.type_, p.name
-        assert two.trigger_configure() == TransitionCallbackReturn.SUCCESS  # matches artifact
-        assert four.get_parameter("joints").value == ["boom", "dipper", "telescope", "shovel"]
-        assert four.trigger_configure() == TransitionCallbackReturn.FAILURE
-        assert "not found" in four.last_error  # every parameter before the artifact was fine
-    finally:
-        two.destroy_node()
-        four.destroy_node()

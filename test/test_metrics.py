@@ -53,3 +53,21 @@ def test_band_energy_counts_only_the_critical_band():
     assert metrics.band_energy(0.5 * in_band, dt) < metrics.band_energy(in_band, dt)
     with pytest.raises(ValueError, match="non-finite"):
         metrics.band_energy(np.array([0.0, np.nan, 1.0]), dt)
+
+
+def test_streaming_stats_match_the_exact_figures_in_constant_memory():
+    """Mean and max exact, p99 within the histogram's 1 % resolution; memory independent of
+    the number of values (a shift-long controller run)."""
+    from deepc_ros.core.metrics import StreamingStats
+
+    rng = np.random.default_rng(3)
+    x = rng.lognormal(mean=np.log(2e-3), sigma=0.6, size=20000)
+    s = StreamingStats()
+    size = s._hist.nbytes
+    for v in x:
+        s.add(v)
+    s.add(float("nan"))  # ignored
+    assert s.count == x.size and s._hist.nbytes == size
+    assert s.mean == pytest.approx(x.mean(), rel=1e-12) and s.max == x.max()
+    assert s.quantile(0.99) == pytest.approx(np.percentile(x, 99), rel=0.015)
+    assert StreamingStats().quantile(0.99) != StreamingStats().quantile(0.99)  # nan when empty

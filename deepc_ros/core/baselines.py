@@ -33,6 +33,12 @@ import scipy.sparse as sp
 from deepc_ros.core.hankel import HankelData
 from deepc_ros.core.mpc import prediction_matrices
 
+#: OSQP iterations per ARX-MPC solve: a deterministic work budget (the closed loop without a
+#: wall-clock deadline stays reproducible and fast).
+MAX_ITER = 4000
+#: Primal residual up to which the iterate of a solve that ran out of iterations is used.
+ITERATE_TOL = 1e-3
+
 
 @dataclass
 class Plan:
@@ -141,7 +147,8 @@ class ARXMPC:
 
     def __init__(
         self, model: ARXModel, *, n, dt, Q, R, lambda_u=0.0, lambda_a=0.0,
-        u_min=-np.inf, u_max=np.inf, pairing="same", time_limit=None, eps=1e-5,
+        u_min=-np.inf, u_max=np.inf, pairing="same", time_limit=None, eps=1e-4,
+        max_iter=MAX_ITER,
     ):  # fmt: skip
         self.model, self.n, self.dt, self.pairing = model, int(n), float(dt), pairing
         A, B, C = model.state_space()
@@ -189,7 +196,7 @@ class ARXMPC:
         self._nrows = (nu, nu, ne * p, ne * p)
         self._solver = osqp.OSQP()
         settings = dict(
-            eps_abs=eps, eps_rel=eps, max_iter=20000, polishing=True, verbose=False,
+            eps_abs=eps, eps_rel=eps, max_iter=int(max_iter), polishing=True, verbose=False,
             adaptive_rho_interval=25, warm_starting=True,
         )  # fmt: skip
         if time_limit:
@@ -240,6 +247,9 @@ class ARXMPC:
         status = {1: "solved", 2: "solved_inaccurate"}.get(res.info.status_val, "failed")
         if "time limit" in str(res.info.status).lower():
             status = "time_limit"
+        elif res.info.status_val == osqp.SolverStatus.OSQP_MAX_ITER_REACHED:
+            # the work budget ran out: the iterate is usable when it is nearly feasible
+            status = "solved_inaccurate" if res.info.prim_res <= ITERATE_TOL else "failed"
         if status == "failed" or res.x is None or not np.all(np.isfinite(res.x)):
             return Plan(np.zeros((self.n, self.m)), np.zeros((self.n, self.p)), math.nan,
                         status if status != "solved" else "failed", dt)  # fmt: skip
@@ -304,7 +314,10 @@ class JointPID:
 
 # --- factories for the controller node (solver_factory(data, settings)) ----------------------
 def arx_mpc_factory(na: int = 2, nb: int = 10):
-    """Build ARXMPC from the artifact and the controller's settings (same cost and limits)."""
+    """Build ARXMPC from the artifact and the controller's settings (same cost and limits).
+
+    `s`: the DeePCConfig fields of the controller plus ``joints`` and ``pairing``.
+    """
 
     def make(data, s):
         model = ARXModel.identify(data, na=na, nb=nb)

@@ -13,6 +13,14 @@ JOINT_LIMITS: dict[str, tuple[float, float]] = {
     "telescope": (0.0, 1.77),
     "shovel": (-2.3, 0.64),
 }
+#: Largest joint velocity the M545's valves deliver (rad/s; telescope m/s): the bound of every
+#: velocity limit a controller may be given.
+JOINT_VELOCITY_LIMITS: dict[str, float] = {
+    "boom": 0.6,
+    "dipper": 0.8,
+    "telescope": 0.5,
+    "shovel": 1.0,
+}
 #: Shovel contact point coordinates in the cabin frame (x forward, z up).
 POINT_NAMES: tuple[str, ...] = ("x", "z")
 POINT_UNITS: dict[str, str] = {"x": "m", "z": "m"}

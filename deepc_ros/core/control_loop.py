@@ -8,7 +8,8 @@ level and message for the diagnostics. It owns
 - the safety rules: stale or non-finite measurements -> zero command, ERROR, history
   cleared and refilled (automatic recovery); solver 'time_limit' or failure -> the next
   element of the last good plan for up to `max_fallback_ticks`, then zero and ERROR;
-- the run log from which the run metrics (c_prec, e_max, c_obj, t_solve) are computed;
+- the run statistics (c_prec, e_max, c_obj, t_solve avg/p99) as running sums, maxima and a
+  histogram quantile: memory stays flat over a shift;
 - optionally a hold (`JointHold`) of redundant joints: an input reference toward a hold pose
   for the solver's input cost (``DeePC.solve(..., u_ref=...)``).
 
@@ -29,13 +30,18 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from deepc_ros.core import metrics
 from deepc_ros.core.deepc import GOOD_STATUSES
+from deepc_ros.core.metrics import StreamingStats
 
 #: Health levels, numerically equal to diagnostic_msgs/DiagnosticStatus OK, WARN, ERROR.
 OK, WARN, ERROR = 0, 1, 2
-#: Solver statuses whose solution is used.
-PAIRINGS = ("next", "same")
+#: Row conventions of (u_ini, y_ini) (module docstring).
+PAIRINGS = ("same", "next")
+#: Ticks over which solver trouble is counted, and how many troubled ticks (fallbacks,
+#: inaccurate plans) in that window raise the level to WARN: a single late solve is normal
+#: operation, a run of them is something a person should look at.
+TROUBLE_WINDOW = 20
+TROUBLE_WARN = 3
 
 
 @dataclass(frozen=True)
@@ -147,26 +153,6 @@ class TickResult:
     fallback_count: int = 0
 
 
-def check_artifact(meta: dict, *, inputs, outputs, t_ini: int, n: int, dt: float) -> None:
-    """Refuse (ValueError naming the field) an artifact that does not fit the controller.
-
-    `meta` holds the artifact's ``input_names``, ``output_names``, ``t_ini``, ``n`` and
-    ``dt`` (DESIGN.md section 6); the keyword arguments are the controller's parameters.
-    """
-    checks = (
-        ("input_names", list(inputs), list(meta.get("input_names", []))),
-        ("output_names", list(outputs), list(meta.get("output_names", []))),
-        ("t_ini", int(t_ini), meta.get("t_ini")),
-        ("n", int(n), meta.get("n")),
-    )
-    for field, want, have in checks:
-        if want != have:
-            raise ValueError(f"artifact {field} is {have} but the controller expects {want}")
-    have_dt = meta.get("dt")
-    if not isinstance(have_dt, (int, float)) or not math.isclose(have_dt, dt, rel_tol=1e-9):
-        raise ValueError(f"artifact dt is {have_dt} but the controller expects {dt}")
-
-
 class ControlLoop:
     """History buffers, staleness checks and the fallback state machine of the controller.
 
@@ -201,10 +187,10 @@ class ControlLoop:
             "tracking_error_stops": 0,
         }
         self.status_counts: dict[str, int] = {}
-        self._log_points: list[np.ndarray] = []
-        self._log_refs: list[np.ndarray] = []
-        self._log_costs: list[float] = []
-        self._log_solve_times: list[float] = []
+        self._errors = StreamingStats(low=1e-6, high=100.0)
+        self._solve_times = StreamingStats(low=1e-6, high=100.0)
+        self._cost_sum = 0.0
+        self._trouble: deque = deque(maxlen=TROUBLE_WINDOW)
 
     # ------------------------------------------------------------------ state
     def reset(self) -> None:
@@ -238,23 +224,27 @@ class ControlLoop:
 
     # ------------------------------------------------------------------- tick
     def tick(
-        self, t: float, y, y_time, r, *, point=None, point_ref=None, joints=None
+        self, t: float, y, age, r, *, point=None, point_ref=None, joints=None, fault=None
     ) -> TickResult:
         """Decide the command for the tick at time `t` (s).
 
-        `y` (p,) is the latest measurement of the outputs, `y_time` the time it was taken or
-        received (the oldest over the topics it is built from; None if one never arrived),
-        `r` (n, p) the reference horizon or None if there is no reference yet. `point` and
-        `point_ref` (shovel x, z and the reference for it now) go into the run log only.
-        `joints` (m,): positions of the input joints, needed with a hold (config.hold).
+        `y` (p,) is the latest measurement of the outputs, `age` how old it is in seconds
+        (the oldest topic it is built from, on the worse of the ROS and the wall clock; None
+        if one never arrived), `r` (n, p) the reference horizon or None if there is none yet.
+        `point` and `point_ref` (shovel x, z and the reference for it now) go into the run
+        statistics only. `joints` (m,): positions of the input joints, needed with a hold.
+        `fault`: a message naming a bad input (e.g. a malformed joint_states) -> zero, ERROR.
         """
         self.counts["ticks"] += 1
         if self._last_t is not None and t < self._last_t:
             self.reset()  # the clock jumped back (simulation reset): old history is void
         self._last_t = t
         res = self._guard(point, point_ref)
+        if res is None and fault:
+            self.counts["non_finite"] += 1
+            res = self._fault(fault)
         if res is None:
-            res = self._decide(t, y, y_time, r, joints)
+            res = self._decide(y, age, r, joints)
         u = np.clip(np.asarray(res.u, dtype=float), self.cfg.u_min, self.cfg.u_max)
         if not np.all(np.isfinite(u)):  # unreachable by construction; a last guard
             u = self.zero
@@ -284,13 +274,14 @@ class ControlLoop:
             return None
         return TickResult(self.zero, "stopped", ERROR, self._tripped + " -> zero command")
 
-    def _decide(self, t, y, y_time, r, joints=None) -> TickResult:
+    def _decide(self, y, age, r, joints=None) -> TickResult:
         cfg = self.cfg
-        age = math.inf if y_time is None else t - y_time
-        if age > cfg.stale_timeout + 1e-6 * cfg.dt:
+        if age is None and not self._tracking:  # the normal start: nothing arrived yet
+            return TickResult(self.zero, "waiting", OK, "waiting for the first measurement")
+        if age is None or age > cfg.stale_timeout + 1e-6 * cfg.dt:
             self.counts["stale"] += 1
             return self._fault(
-                "no measurement yet" if y_time is None else f"stale inputs: {age:.3f} s old"
+                "measurements stopped" if age is None else f"stale inputs: {age:.3f} s old"
             )
         y = np.asarray(y, dtype=float).reshape(-1)
         if y.shape != (cfg.p,) or not np.all(np.isfinite(y)):
@@ -348,7 +339,7 @@ class ControlLoop:
             solve_time = wall
         self.counts["solves"] += 1
         self.status_counts[status] = self.status_counts.get(status, 0) + 1
-        self._log_solve_times.append(solve_time)
+        self._solve_times.add(solve_time)
 
         plan = None
         if sol is not None and status in GOOD_STATUSES:
@@ -360,8 +351,8 @@ class ControlLoop:
             self._fallbacks = 0
             cost = float(getattr(sol, "cost", float("nan")))
             if math.isfinite(cost):
-                self._log_costs.append(cost)
-            level = OK if status == "solved" else WARN
+                self._cost_sum += cost
+            level = self._trouble_level(status != "solved")
             return TickResult(self._plan[0].copy(), "deepc", level, status, sol, solve_time)
 
         self._fallbacks += 1
@@ -374,48 +365,44 @@ class ControlLoop:
             self.counts["fallbacks"] += 1
             msg = f"solver {status}{error}: fallback to plan step {self._fallbacks}"
             u = self._plan[self._fallbacks].copy()
-            return TickResult(u, "fallback", WARN, msg, sol, solve_time, self._fallbacks)
+            level = self._trouble_level(True)
+            return TickResult(u, "fallback", level, msg, sol, solve_time, self._fallbacks)
         self._plan = None
+        self._trouble.append(True)
         self.counts["zero_after_fallback"] += 1
         msg = f"solver {status}{error}: no usable plan -> zero command"
         return TickResult(self.zero, "stopped", ERROR, msg, sol, solve_time, self._fallbacks)
 
-    # -------------------------------------------------------------------- log
+    def _trouble_level(self, troubled: bool) -> int:
+        """OK, or WARN when solver trouble has become frequent (TROUBLE_WARN in the window)."""
+        self._trouble.append(troubled)
+        return WARN if sum(self._trouble) >= TROUBLE_WARN else OK
+
+    # ---------------------------------------------------------------- statistics
     def _log(self, res: TickResult, point, point_ref) -> None:
         if not self._tracking or point is None or point_ref is None:
             return
         p = np.asarray(point, dtype=float).reshape(-1)
         q = np.asarray(point_ref, dtype=float).reshape(-1)
         if p.shape == q.shape and np.all(np.isfinite(p)) and np.all(np.isfinite(q)):
-            self._log_points.append(p)
-            self._log_refs.append(q)
-
-    @property
-    def tracking_log(self) -> tuple[np.ndarray, np.ndarray]:
-        """(points, references), (k, 2) each, of the ticks since closed-loop control began."""
-        if not self._log_points:
-            return np.zeros((0, 2)), np.zeros((0, 2))
-        return np.array(self._log_points), np.array(self._log_refs)
+            self._errors.add(float(np.linalg.norm(p - q)))
 
     @property
     def hold_position(self) -> tuple[float, ...] | None:
         """The pose the held joints are pulled to (None before it is latched or no hold)."""
         return self._hold_position
 
-    @property
-    def solve_times(self) -> np.ndarray:
-        """Solve time (s) of every solve of the run."""
-        return np.array(self._log_solve_times)
-
     def metrics(self) -> dict:
-        """Run metrics: c_prec, e_max, c_obj, t_solve_avg, t_solve_p99 and the counters."""
-        y, r = self.tracking_log
-        return metrics.summarize(
-            y,
-            r,
-            self._log_costs,
-            self._log_solve_times,
-            tracked_ticks=int(y.shape[0]),
-            statuses=dict(self.status_counts),
+        """Run metrics: c_prec, e_max (on the points the loop was given), c_obj, t_solve_avg,
+        t_solve_p99 and the counters; computed from running statistics."""
+        return {
+            "c_prec": self._errors.mean,
+            "e_max": self._errors.max,
+            "c_obj": self._cost_sum,
+            "t_solve_avg": self._solve_times.mean,
+            "t_solve_p99": self._solve_times.quantile(0.99),
+            "t_solve_max": self._solve_times.max,
+            "tracked_ticks": self._errors.count,
+            "statuses": dict(self.status_counts),
             **self.counts,
-        )
+        }

@@ -166,8 +166,15 @@ class DeePCConfig:
     sigma_norm: str = "l1"
     g_norm: str = "l1"
     rate_norm: str = "inf"
+    problem: str = "thesis"  # TEMPORARY shim until the solver branch lands
+    blas_threads: int = 1  # TEMPORARY shim
 
     def __post_init__(self):
+        if self.problem == "quadratic":  # TEMPORARY shim
+            self.sigma_norm = self.g_norm = self.rate_norm = "l2"
+            self.rate_norm = "l2"
+        if self.solver in ("auto", "quadratic"):  # TEMPORARY shim
+            self.solver = "dense"
         if int(self.t_ini) != self.t_ini or self.t_ini < 1:
             raise ValueError(f"t_ini must be a positive integer, got {self.t_ini}")
         if int(self.n) != self.n or self.n < 1:

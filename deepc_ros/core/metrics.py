@@ -91,3 +91,49 @@ def summarize(y, r, costs, solve_times, **extra) -> dict:
     }
     out.update(extra)
     return out
+
+
+class StreamingStats:
+    """Count, mean, max and a quantile of a stream in constant memory (a shift-long run).
+
+    The quantile comes from a histogram with logarithmic bins of `resolution` relative width
+    between `low` and `high` (values outside are counted in the end bins), so p99 of solve
+    times is known to about 1 % without keeping them.
+    """
+
+    def __init__(self, low: float = 1e-6, high: float = 100.0, resolution: float = 0.01):
+        self.low, self.high = float(low), float(high)
+        self._log_step = float(np.log1p(resolution))
+        bins = int(np.ceil(np.log(self.high / self.low) / self._log_step)) + 2
+        self._hist = np.zeros(bins, dtype=np.int64)
+        self.count = 0
+        self.total = 0.0
+        self.max = float("nan")
+
+    def add(self, value: float) -> None:
+        """Add one finite value (non-finite values are ignored)."""
+        v = float(value)
+        if not np.isfinite(v):
+            return
+        self.count += 1
+        self.total += v
+        self.max = v if self.count == 1 else max(self.max, v)
+        if v <= self.low:
+            k = 0
+        else:
+            k = min(int(np.log(v / self.low) / self._log_step) + 1, self._hist.size - 1)
+        self._hist[k] += 1
+
+    @property
+    def mean(self) -> float:
+        return self.total / self.count if self.count else float("nan")
+
+    def quantile(self, q: float) -> float:
+        """The q-quantile (0..1), to the histogram's resolution (upper bin edge, capped at
+        the maximum seen)."""
+        if not self.count:
+            return float("nan")
+        rank = q * self.count
+        k = int(np.searchsorted(np.cumsum(self._hist), rank, side="left"))
+        edge = self.low * float(np.exp(self._log_step * k))
+        return min(edge, self.max)

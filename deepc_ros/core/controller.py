@@ -1,0 +1,306 @@
+"""The controller's per-tick front end, shared by the deepc_controller node and the ROS-free
+closed loop: inputs in as arrays, one command out per tick, and what /diagnostics says.
+
+`Controller` is built from resolved parameters (core.params) and a Hankel artifact. The node
+feeds it the messages it receives (`joint_state`, `shovel_point`, `reference_path`) with the
+ROS time and the wall (steady) time of their arrival, and calls `tick` every period; the
+ROS-free loop (deepc_ros.experiment) does the same with the simulator's measurements. So the
+two run the same code: measurement checks, staleness on both clocks, the reference (a circle
+anchored at the shovel's position when the loop starts, or a timed path), the horizon, the
+ControlLoop decision and the diagnostics values.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from deepc_ros.core.channels import JOINT_NAMES, JOINT_UNITS, POINT_NAMES
+from deepc_ros.core.control_loop import WARN, ControlLoop, JointHold, LoopConfig
+from deepc_ros.core.deepc import DeePC, DeePCConfig
+from deepc_ros.core.hankel import HankelData
+from deepc_ros.core.kinematics import workspace_problem
+from deepc_ros.core.online import OnlineDeePC
+from deepc_ros.core.params import ParameterError, Resolved
+from deepc_ros.core.reference import CircleReference, TimedPath, output_horizon
+
+#: A measurement stamp further than this from the controller's clock [s] is taken to be on
+#: another clock (e.g. a driver stamping wall time while the controller runs on sim time):
+#: no measurement lag is reported then.
+CLOCKS_AGREE = 10.0
+#: Seconds without a first measurement after activation before the wait becomes a WARN.
+FIRST_MEASUREMENT_WARN = 2.0
+
+
+@dataclass
+class _Input:
+    """The latest value of one input topic and when it arrived (ROS and steady clock)."""
+
+    value: np.ndarray
+    ros: float | None = None
+    steady: float | None = None
+    stamp: float = math.nan
+
+    def age(self, now: float, steady: float) -> float | None:
+        if self.ros is None:
+            return None
+        return max(now - self.ros, steady - self.steady)
+
+
+@dataclass
+class Tick:
+    """What one tick produced: the command, r_0 for reference_point, health and values."""
+
+    u: np.ndarray
+    level: int
+    message: str
+    mode: str
+    r0: np.ndarray | None = None  #: (2,) shovel reference of horizon row 0, or None
+    r_now: np.ndarray | None = None  #: (2,) shovel reference at the tick's time, or None
+    values: dict = field(default_factory=dict)  #: /diagnostics key-values (strings)
+    solution: object = None
+
+
+def artifact_facts(data: HankelData) -> dict:
+    """What `ControllerSettings.resolve` checks the settings against, from the artifact."""
+    return {
+        "input_names": list(data.input_names),
+        "output_names": list(data.output_names),
+        "t_ini": data.t_ini,
+        "n": data.n,
+        "dt": data.dt,
+        "pairing": data.meta.get("pairing"),
+    }
+
+
+def build_solver(resolved: Resolved, data: HankelData):
+    """The DeePC solver of these settings (OnlineDeePC with an online window)."""
+    cfg = DeePCConfig(**resolved.deepc_fields())
+    window = resolved.online_window
+    if window:
+        return OnlineDeePC(data, cfg, window, int(resolved.settings["online.every"]))
+    return DeePC(data, cfg)
+
+
+def check_reference(resolved: Resolved) -> None:
+    """ParameterError when the built-in circle leaves the machine's workspace."""
+    if resolved.settings["reference.type"] != "circle":
+        return
+    try:
+        circle = CircleReference(**resolved.circle())
+    except ValueError as exc:
+        raise ParameterError(f"parameters 'reference.*': {exc}") from None
+    angles = np.linspace(0.0, 2.0 * math.pi, 72, endpoint=False)
+    pts = circle.center + circle.radius * np.column_stack((np.cos(angles), np.sin(angles)))
+    problem = workspace_problem(pts)
+    if problem:
+        raise ParameterError(f"parameters 'reference.*': the circle {problem}")
+
+
+class Controller:
+    """One controller instance: solver, loop, reference and input bookkeeping.
+
+    `solver`: use this instead of building DeePC (a baseline with the same ``solve``/``reset``
+    interface, or a test double). Raises ParameterError / ValueError naming a bad setting.
+    """
+
+    def __init__(self, resolved: Resolved, data: HankelData, solver=None):
+        check_reference(resolved)
+        self.resolved = resolved
+        self.data = data
+        s = resolved.settings
+        self.solver = build_solver(resolved, data) if solver is None else solver
+        hold = resolved.hold()
+        lo, hi = resolved.velocity_limits()
+        self.loop_config = LoopConfig(
+            m=resolved.m,
+            p=resolved.p,
+            t_ini=resolved.t_ini,
+            n=resolved.n,
+            dt=resolved.dt,
+            u_min=lo,
+            u_max=hi,
+            stale_timeout=float(s["stale_timeout"]),
+            max_fallback_ticks=int(s["max_fallback_ticks"]),
+            pairing=resolved.pairing,
+            max_tracking_error=float(s["max_tracking_error"]) or math.inf,
+            hold=None
+            if hold is None
+            else JointHold(
+                inputs=tuple(resolved.joints.index(j) for j in hold.joints),
+                gain=hold.gain,
+                max_rate=hold.max_rate,
+                position=hold.position,
+            ),
+        )
+        self._joint_index = [JOINT_NAMES.index(j) for j in resolved.joints]
+        #: joints whose positions the loop needs: inputs (hold) and joint outputs
+        self._needed = sorted(
+            set(resolved.joints) | {o for o in resolved.outputs if o in JOINT_NAMES},
+            key=JOINT_NAMES.index,
+        )
+        self.loop = ControlLoop(self.solver, self.loop_config)
+        self._path: TimedPath | None = None
+        self.start(0.0, 0.0)
+
+    # ------------------------------------------------------------------ lifecycle
+    def start(self, now: float, steady: float) -> None:
+        """A fresh run: empty history, the reference anchored anew, statistics cleared."""
+        self.loop = ControlLoop(self.solver, self.loop_config)
+        self.loop.reset()  # the solver must not warm-start from a previous run
+        self._joints = _Input(np.full(len(JOINT_NAMES), np.nan))
+        self._point = _Input(np.full(2, np.nan))
+        self._fault = ""
+        self._reference = None
+        self._started = (now, steady)
+
+    def metrics(self) -> dict:
+        """The run's statistics (ControlLoop.metrics)."""
+        return self.loop.metrics()
+
+    @property
+    def zero(self) -> np.ndarray:
+        return self.loop.zero
+
+    # ---------------------------------------------------------------------- inputs
+    def joint_state(self, names, positions, *, now, steady, stamp=math.nan) -> str:
+        """Take a joint_states message; returns '' or the problem (also reported at the next
+        tick as ERROR with a zero command): missing joints, lengths, non-finite values."""
+        names, positions = list(names), list(positions)
+        problem = ""
+        if len(positions) != len(names):
+            problem = f"{len(names)} names but {len(positions)} positions"
+        else:
+            index = {n: i for i, n in enumerate(names)}
+            missing = [j for j in self._needed if j not in index]
+            if missing:
+                problem = f"no position for {', '.join(missing)}"
+            else:
+                values = np.array([positions[index[j]] for j in self._needed], dtype=float)
+                bad = [j for j, v in zip(self._needed, values, strict=True) if not np.isfinite(v)]
+                if bad:
+                    problem = f"non-finite position of {', '.join(bad)}"
+        if problem:
+            self._fault = f"joint_states: {problem}"
+            return self._fault
+        q = np.full(len(JOINT_NAMES), np.nan)
+        for name, value in zip(names, positions, strict=True):
+            if name in JOINT_NAMES:
+                q[JOINT_NAMES.index(name)] = float(value)
+        self._joints = _Input(q, now, steady, stamp)
+        self._fault = "" if self._fault.startswith("joint_states") else self._fault
+        return ""
+
+    def shovel_point(self, xz, *, now, steady, stamp=math.nan) -> str:
+        """Take a shovel_position (x, z); returns '' or the problem (non-finite)."""
+        xz = np.asarray(xz, dtype=float).reshape(-1)
+        if xz.shape != (2,) or not np.all(np.isfinite(xz)):
+            self._fault = "shovel_position: non-finite point"
+            return self._fault
+        self._point = _Input(xz, now, steady, stamp)
+        self._fault = "" if self._fault.startswith("shovel_position") else self._fault
+        return ""
+
+    def reference_path(self, times, points) -> str:
+        """Take a timed reference path; returns '' or why it is ignored."""
+        try:
+            times = np.asarray(times, dtype=float)
+            if times.size and not np.any(times):
+                raise ValueError("poses carry no stamps")
+            path = TimedPath(times, np.asarray(points, dtype=float).reshape(-1, 2))
+        except ValueError as exc:
+            return f"reference path ignored: {exc}"
+        problem = workspace_problem(path.pts)
+        if problem:
+            return f"reference path ignored: it {problem}"
+        self._path = path
+        return ""
+
+    # ------------------------------------------------------------------------ tick
+    def _measurement(self, now, steady) -> tuple[np.ndarray, float | None]:
+        y = np.empty(self.resolved.p)
+        for j, name in enumerate(self.resolved.outputs):
+            if name in POINT_NAMES:
+                y[j] = self._point.value[POINT_NAMES.index(name)]
+            else:
+                y[j] = self._joints.value[JOINT_NAMES.index(name)]
+        ages = [self._joints.age(now, steady), self._point.age(now, steady)]
+        return y, None if None in ages else max(ages)
+
+    def _current_reference(self, now):
+        s = self.resolved.settings
+        if s["reference.type"] == "topic":
+            return self._path
+        if self._reference is not None and now < self._reference.t0:
+            self._reference = None  # the clock went back (simulation reset): start again
+        if self._reference is None and np.all(np.isfinite(self._point.value)):
+            self._reference = CircleReference(
+                **self.resolved.circle(), start=self._point.value, t0=now
+            )
+        return self._reference
+
+    def tick(self, now: float, steady: float) -> Tick:
+        """One control period at ROS time `now` (steady: wall clock): always a command."""
+        cfg = self.loop_config
+        y, age = self._measurement(now, steady)
+        ref = self._current_reference(now)
+        r = r_now = None
+        if ref is not None and np.all(np.isfinite(y)):
+            r = output_horizon(ref, now, cfg.n, cfg.dt, self.resolved.outputs, y,
+                               cfg.horizon_offset)  # fmt: skip
+            r_now = ref.points([now])[0]
+        q = self._joints.value[self._joint_index]
+        res = self.loop.tick(
+            now, y, age, r, point=self._point.value, point_ref=r_now, joints=q,
+            fault=self._fault or None,
+        )  # fmt: skip
+        level, message = res.level, res.message
+        waited = steady - self._started[1]
+        if res.mode == "waiting" and age is None and waited > FIRST_MEASUREMENT_WARN:
+            level, message = WARN, f"no measurement for {waited:.1f} s after activation"
+        r0 = None
+        if r is not None:
+            outs = self.resolved.outputs
+            r0 = np.array([r[0, outs.index("x")], r[0, outs.index("z")]])
+        tick = Tick(res.u, level, message, res.mode, r0, r_now, solution=res.solution)
+        tick.values = self._values(res, age, now, r_now)
+        return tick
+
+    def _values(self, res, age, now, r_now) -> dict:
+        """The /diagnostics key-values of a tick (strings)."""
+        sol = res.solution
+        status, cost, sigma_l1, g_l1 = "none", math.nan, math.nan, math.nan
+        if sol is not None:
+            status = str(sol.status)
+            cost = float(getattr(sol, "cost", math.nan))
+            sigma_l1 = float(np.sum(np.abs(getattr(sol, "sigma", math.nan))))
+            g_l1 = float(np.sum(np.abs(getattr(sol, "g", math.nan))))
+        error = math.nan
+        if r_now is not None and np.all(np.isfinite(self._point.value)):
+            error = float(np.linalg.norm(self._point.value - r_now))
+        stamps = [self._joints.stamp, self._point.stamp]
+        lag = now - min(stamps) if all(np.isfinite(stamps)) else math.nan
+        lag_text = f"{lag:.3f}" if abs(lag) < CLOCKS_AGREE else "n/a (sensor clock differs)"
+        values = {
+            "mode": res.mode,
+            "solver_status": status,
+            "solve_time_ms": f"{res.solve_time * 1e3:.3f}",
+            "cost": f"{cost:.6g}",
+            "sigma_l1": f"{sigma_l1:.6g}",
+            "g_l1": f"{g_l1:.6g}",
+            "tracking_error_m": f"{error:.4f}",
+            "fallback_count": str(res.fallback_count),
+            "input_age_s": "none yet" if age is None else f"{age:.3f}",
+            "measurement_lag_s": lag_text if np.isfinite(lag) else "none yet",
+            "stale_inputs": str(age is not None and age > self.loop_config.stale_timeout).lower(),
+            "command": " ".join(f"{v:.4f}" for v in res.u),
+            "units": " ".join(f"{JOINT_UNITS[j]}/s" for j in self.resolved.joints),
+        }
+        info = getattr(sol, "info", None) or {}
+        if "online_columns" in info:
+            values["online_columns"] = str(info["online_columns"])
+        if info.get("online_error"):
+            values["online_error"] = str(info["online_error"])
+        return values

@@ -1,0 +1,1 @@
+"""ROS-free experiments on the simulator: scenarios, data collection, the closed loop."""
