@@ -28,10 +28,13 @@ Two methods share one epigraph form (x = g, t_g >= |g|, s_k >= |A_i w - b_i|):
   the violated rows (or, when none is violated, drops those with negative duals). A face
   that passes is the exact optimum (to rounding) with a duality-gap certificate.
 
-Accuracy: a certified face satisfies feasibility, dual feasibility and the duality gap to
-``CERT_TOL`` (relative); when no face passes, the IPM point is returned, 'solved' if its
-relative residuals and gap are below ``IPM_TOL``. Both are far inside the 1e-3 relative cost
-accuracy asked of the controller.
+Accuracy (docs/solver.md): a certified face satisfies primal feasibility, dual feasibility,
+stationarity and the duality gap to ``CERT_TOL``, each relative to its natural scale (the
+row sizes, the lambdas, the cost). When no face passes, the interior point point counts as
+'solved' only when its own relative residuals and gap are below ``IPM_CERT_TOL`` (its dual
+residual is measured against the linear term, a weaker scale, hence the tighter bound);
+otherwise it is 'solved_inaccurate' (below ``INACCURATE_TOL``) with its measures in
+``QPResult.cert``.
 """
 
 from __future__ import annotations
@@ -43,11 +46,19 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg as sl
 
-#: Relative tolerance of the optimality check of a face (feasibility and duality gap).
+#: Relative residuals and duality gap of a 'solved' point (every back-end, solvers.base).
 CERT_TOL = 1e-7
-#: Relative residuals and duality gap at which the IPM hands over to the polish, and below
-#: which an IPM point counts as 'solved' when no face could be certified.
+#: Relative residuals and duality gap of a 'solved_inaccurate' point (every back-end).
+INACCURATE_TOL = 1e-3
+#: Relative residuals and duality gap at which the IPM hands over to the polish.
 IPM_TOL = 1e-5
+#: Merit below which an IPM point counts as 'solved' when no face could be certified (the
+#: issue-22 false 'solved' accepted IPM_TOL here: points up to 5e-4 above the optimum).
+IPM_CERT_TOL = 1e-9
+#: Face solves per polish (one polish after each of the two IPM stages).
+MAX_FACES = 6
+#: IPM iterations per stage.
+IPM_MAX_ITER = 60
 #: Relative residual of a Newton direction above which it gets extra refinement steps (up to
 #: ``refine_max``): near the optimum one step leaves the dual residual stalling at ~1e-5.
 REFINE_TOL = 1e-8
@@ -81,6 +92,7 @@ class QPResult:
     dual_g: np.ndarray | None = None  # -(gradient of the smooth part) in g: |.| <= lam_g
     nu: np.ndarray | None = None  # multipliers of the equality rows Z_e g = b0
     info: dict = field(default_factory=dict)
+    cert: dict = field(default_factory=dict)  # relative pres, dres, gap of the point
 
 
 class CondensedQP:
@@ -660,14 +672,19 @@ class CondensedQP:
         eq = float(np.abs(self.Ze @ g - v.b0).max()) if self.re else 0.0
         eqs = 1.0 + (float(np.abs(v.b0).max()) if self.re else 0.0)
         viol = max(pviol, dviol, eq / eqs, sres)
-        ok = viol <= CERT_TOL and abs(gap) <= CERT_TOL * max(1.0, abs(obj))
+        cert = dict(
+            pres=float(max(pviol, eq / eqs, 0.0)),
+            dres=float(max(dviol, sres, 0.0)),
+            gap=float(abs(gap) / max(1.0, abs(obj))),
+        )
+        ok = max(cert.values()) <= CERT_TOL
         # primal-dual active set update
         Wn = (z / zs > -CERT_TOL) & (s / row_scale < CERT_TOL)
         Wn |= s / row_scale < -CERT_TOL
         Wn &= ~(z / zs < -CERT_TOL)
-        return ok, Wn, gap, viol, obj
+        return ok, Wn, gap, viol, obj, cert
 
-    def polish(self, W, v: QPVectors, max_faces=6, deadline=None, g_ref=None):
+    def polish(self, W, v: QPVectors, max_faces=MAX_FACES, deadline=None, g_ref=None):
         """Active-set iterations from the mask W; (best face dict or None, faces used).
 
         The best face has the key 'certified' when it passed the KKT check.
@@ -688,8 +705,8 @@ class CondensedQP:
             if F is None:
                 return best, k + 1
             g_ref = F["g"]
-            ok, Wn, gap, viol, obj = self.check(F, v)
-            F.update(gap=gap, viol=viol, obj=obj, W=W)
+            ok, Wn, gap, viol, obj, cert = self.check(F, v)
+            F.update(gap=gap, viol=viol, obj=obj, W=W, cert=cert)
             if best is None or viol < best["viol"]:
                 best = F
             if ok:
@@ -702,23 +719,33 @@ class CondensedQP:
         return best, max_faces
 
     # ------------------------------------------------------------------ driver
-    def solve(self, v: QPVectors, time_limit=None, max_iter=60, max_faces=2):
+    def solve(self, v: QPVectors, time_limit=None, max_iter=None):
         """Solve one instance: IPM to moderate accuracy, then certified active-set polish.
 
-        Status 'solved': a face passed the KKT check (or, if none did, the IPM's own relative
-        residuals and gap are below IPM_TOL); 'solved_inaccurate': below 1e-3; 'time_limit':
-        the deadline passed, g is the best finite iterate so far; 'failed' otherwise.
+        If no face passes, the IPM goes on to IPM_CERT_TOL and the polish is tried again.
+        Status 'solved': a face passed the KKT check, or the IPM's merit is below
+        IPM_CERT_TOL; 'solved_inaccurate': the best point's merit is below INACCURATE_TOL;
+        'time_limit': the deadline or `max_iter` (IPM iterations plus face solves, a
+        deterministic cap) ran out first, g is the best finite point so far; 'failed'
+        otherwise. ``cert`` holds the relative residuals and gap of the returned point.
         """
         t0 = time.perf_counter()
         deadline = None if time_limit is None else t0 + time_limit
+        work = 2 * (IPM_MAX_ITER + MAX_FACES) if max_iter is None else int(max_iter)
         faces = iters = 0
         info = {}
         best = None
         try:
             start = None
-            for stage, tol in enumerate((IPM_TOL, 1e-7)):
+            for stage, tol in enumerate((IPM_TOL, IPM_CERT_TOL)):
+                if work - iters - faces <= 0:
+                    break
                 x, ipm_info = self.ipm(
-                    v, deadline=deadline, tol=tol, max_iter=max_iter, start=start
+                    v,
+                    deadline=deadline,
+                    tol=tol,
+                    max_iter=min(IPM_MAX_ITER, work - iters - faces),
+                    start=start,
                 )
                 iters += ipm_info["iterations"]
                 info[f"ipm{stage}"] = {
@@ -728,17 +755,31 @@ class CondensedQP:
                 if ipm_info["status"] == "time_limit":
                     raise _Timeout(best)
                 W = self.active_from_ipm(x, ipm_info.get("prev_sz"))
-                F, k = self.polish(W, v, max_faces=max_faces, deadline=deadline, g_ref=x[0])
+                F, k = self.polish(
+                    W,
+                    v,
+                    max_faces=min(MAX_FACES, work - iters - faces),
+                    deadline=deadline,
+                    g_ref=x[0],
+                )
                 faces += k
                 if F is not None and F.get("certified"):
                     return self._result(F, v, "solved", iters, faces, info)
-                if best["merit"] <= IPM_TOL or ipm_info["status"] not in ("solved", "max_iter"):
+                if best["merit"] <= IPM_CERT_TOL or ipm_info["status"] not in (
+                    "solved",
+                    "max_iter",
+                ):
                     break  # accurate enough, or the IPM cannot get more accurate
                 start = x
-            merit = best["merit"]
-            status = (
-                "solved" if merit <= IPM_TOL else "solved_inaccurate" if merit < 1e-3 else "failed"
-            )
+            merit = best["merit"] if best is not None else math.inf
+            if merit <= IPM_CERT_TOL:
+                status = "solved"
+            elif work - iters - faces <= 0:
+                status = "time_limit"  # the iteration budget ran out first
+            else:
+                status = "solved_inaccurate" if merit <= INACCURATE_TOL else "failed"
+            if best is None:
+                best = dict(g=np.zeros(self.c), cert={})
             return self._result(best, v, status, iters, faces, info)
         except _Timeout as exc:
             # best iterate: a (nearly) feasible face if the polish had one, else the IPM's
@@ -750,25 +791,31 @@ class CondensedQP:
 
     def _ipm_point(self, x, v, ipm_info):
         g = x[0]
-        merit = max(ipm_info["pres"], ipm_info["dres"], ipm_info["gap"])
-        return dict(g=g, W=None, gap=math.inf, merit=merit, nu=x[5])
+        cert = {k: float(ipm_info[k]) for k in ("pres", "dres", "gap")}
+        merit = max(cert.values())
+        return dict(g=g, W=None, gap=math.inf, merit=merit, nu=x[5], cert=cert)
 
     def _result(self, F, v, status, iters, faces, info):
         g = np.asarray(F["g"], dtype=float)
         if not np.all(np.isfinite(g)):
             g = np.zeros(self.c)
             status = "failed"
+        obj = self.objective(g, v)
+        gap = F.get("gap", math.inf)
+        if "merit" in F and math.isfinite(F["merit"]):  # IPM point: its relative gap
+            gap = F["cert"]["gap"] * max(1.0, abs(obj))
         return QPResult(
             g=g,
-            objective=self.objective(g, v),
+            objective=obj,
             status=status,
             iterations=iters,
             face_solves=faces,
-            gap=float(F.get("gap", math.inf)) if status == "solved" else math.inf,
+            gap=float(gap),
             active=F.get("W"),
             dual_g=F.get("vv"),
             nu=F.get("nu"),
             info=info,
+            cert=dict(F.get("cert", {})),
         )
 
 

@@ -1,7 +1,7 @@
 """Exact solver of the all-quadratic condensed DeePC problem in well under a millisecond.
 
-With every penalty squared (``DeePCConfig`` sigma_norm, g_norm and rate_norm all 'l2' and
-lambda_g > 0) the condensed problem of ``qp_dense`` has no l1/inf-norm terms left::
+With every penalty squared (``DeePCConfig.problem = 'quadratic'``, lambda_g > 0) the
+condensed problem of ``qp_dense`` has no l1/inf-norm terms left::
 
     min_g  1/2 g'H g + q_g'g     s.t.  Z_e g = b0,  lo <= C g <= hi
 
@@ -19,7 +19,7 @@ interior point method of ``qp_dense``.
 
 Why a separate solver: the exact problem (6.3) with its l1 and inf-norm terms changes
 hundreds of active epigraph rows between control steps, which keeps every exact method above
-the 20 Hz budget at 4-DOF (README); the quadratic variant has only the input box, whose
+the 20 Hz budget at 4-DOF (docs/solver.md); the quadratic problem has only the input box, whose
 active set changes by a few rows per step.
 """
 
@@ -136,10 +136,12 @@ class QuadraticQP:
         return g, u, act
 
     # ------------------------------------------------------------------ driver
-    def solve(self, v: QPVectors, time_limit=None) -> QPResult | None:
+    def solve(self, v: QPVectors, time_limit=None, max_iter=None) -> QPResult | None:
         """Solve one instance: the optimum ('solved'), the current feasible point
-        ('time_limit') or None when the active-set method did not end within max_steps."""
+        ('time_limit': the deadline or `max_iter` active-set steps ran out) or None when the
+        method did not end within its own cap ``max_steps`` (the caller falls back)."""
         t0 = time.perf_counter()
+        cap = self.max_steps if max_iter is None else min(self.max_steps, int(max_iter))
         qg = self.Zf.T @ v.q
         g0 = self._equality_optimum(qg, v.b0)
         u0 = self.C @ g0
@@ -148,7 +150,11 @@ class QuadraticQP:
         x, ux, act = self._feasible_start(g0, u0, act)
         scale = 1.0 + np.abs(ux).max(initial=0.0)
         steps = 0
-        while steps < self.max_steps:
+        while True:
+            if steps >= cap:
+                if cap < self.max_steps:  # the caller's budget, not this method's own cap
+                    return self._result(x, v, "time_limit", steps, act, None)
+                return None
             steps += 1
             if time_limit is not None and time.perf_counter() - t0 > time_limit:
                 return self._result(x, v, "time_limit", steps, act, None)
@@ -175,7 +181,6 @@ class QuadraticQP:
             x, ux = x + alpha * pg, ux + alpha * pu
             if block >= 0:
                 act[block] = side
-        return None
 
     def _certified(self, g, v, steps, act, nu, qg):
         """Refine the optimum of the final active set (REFINE_STEPS steps of iterative
@@ -205,19 +210,33 @@ class QuadraticQP:
         if not (ok and stat <= KKT_TOL * ref):
             return None
         self._active = act.copy()
-        return self._result(g, v, "solved", steps, act, mu, stat / ref)
+        # the gap of a KKT point is its complementarity: nu_i (C_i g - bound_i) on held rows
+        obj = self.objective(g, v)
+        gap = float(np.abs(nu[A] * (CA @ g - bnd)).sum()) if A.size else 0.0
+        viol = max(float((u - self.hi).max(initial=0.0)), float((self.lo - u).max(initial=0.0)))
+        cert = dict(
+            pres=max(viol / (1.0 + np.abs(u).max(initial=0.0)), eq / (1.0 + _amax(v.b0))),
+            dres=max(stat / ref, float(np.maximum(-act * nu, 0.0).max(initial=0.0))),
+            gap=gap / max(1.0, abs(obj)),
+        )
+        return self._result(g, v, "solved", steps, act, mu, gap, cert)
 
-    def _result(self, g, v, status, steps, act, mu, stat=math.inf):
+    def _result(self, g, v, status, steps, act, mu, gap=math.inf, cert=None):
         return QPResult(
             g=g,
             objective=self.objective(g, v),
             status=status,
             iterations=0,
             face_solves=steps,
-            gap=float(stat),
+            gap=float(gap),
             nu=mu,
             info={"method": "quadratic_active_set", "active_rows": int(np.count_nonzero(act))},
+            cert=cert or {},
         )
+
+
+def _amax(a) -> float:
+    return float(np.abs(a).max()) if np.size(a) else 0.0
 
 
 def _check_pd(S, what):
