@@ -1,52 +1,181 @@
-"""Independent CVXPY formulation of DESIGN.md section 4, solved by Clarabel (test oracle)."""
+"""Independent CVXPY formulation of DESIGN.md section 4 (and the quadratic problem), solved by
+Clarabel, as a test oracle that does not need Clarabel to reach any tolerance.
+
+The oracle's point is made exactly feasible (a least-norm correction onto the equality rows
+and the bound rows it has at or past a bound) and its cost evaluated with the formula: that
+is an upper bound on the optimum whatever Clarabel's status. Clarabel's own objective is a
+lower bound only to the accuracy its status certifies (``uncertainty``).
+"""
 
 import math
+from dataclasses import dataclass
 
 import cvxpy as cp
 import numpy as np
+
+#: Clarabel's reduced ('optimal_inaccurate') gap tolerance at its defaults (clarabel 0.11).
+REDUCED_TOL = 5e-5
+
+
+@dataclass
+class Reference:
+    upper: float  # cost at the oracle's point made exactly feasible (>= the optimum)
+    value: float  # Clarabel's objective value
+    status: str
+    uncertainty: float  # what Clarabel's status certifies about `value` (absolute)
+    g: np.ndarray
+    u: np.ndarray
+    y: np.ndarray
+
+
+class ReferenceProblem:
+    """The problem written from the formula in CVXPY with Parameters (built once per
+    controller, so a closed loop of references costs one canonicalization)."""
+
+    def __init__(self, data, cfg, Q, R, u_min, u_max, y_min=None, y_max=None):
+        n, t, m, p = cfg.n, cfg.t_ini, data.m, data.p
+        quad = cfg.problem == "quadratic"
+        self.u_ini, self.y_ini = cp.Parameter((t, m)), cp.Parameter((t, p))
+        self.r, self.u_ref = cp.Parameter((n, p)), cp.Parameter((n, m))
+        g = cp.Variable(data.columns)
+        u = cp.Variable((n, m))
+        y = cp.Variable((n, p))
+        cons = [
+            data.Up @ g == cp.vec(self.u_ini, order="C"),
+            data.Uf @ g == cp.vec(u, order="C"),
+            data.Yf @ g == cp.vec(y, order="C"),
+        ]
+        cost = 0
+        rate = cp.sum_squares if quad else cp.norm_inf
+        norm = cp.sum_squares if quad else cp.norm1
+        if cfg.lambda_y == math.inf:
+            cons.append(data.Yp @ g == cp.vec(self.y_ini, order="C"))
+        else:
+            sigma = cp.Variable(t * p)
+            cons.append(data.Yp @ g == cp.vec(self.y_ini, order="C") + sigma)
+            if cfg.lambda_y > 0:
+                cost += cfg.lambda_y * norm(sigma)
+        Lq = np.linalg.cholesky(Q + 1e-300 * np.eye(p)).T
+        Lr = np.linalg.cholesky(R + 1e-300 * np.eye(m)).T
+        cost += cp.sum_squares((y - self.r) @ Lq.T) + cp.sum_squares((u - self.u_ref) @ Lr.T)
+        for k in range(n):
+            du = u[k] - (self.u_ini[t - 1] if k == 0 else u[k - 1])
+            if cfg.lambda_u > 0:
+                cost += cfg.lambda_u * rate(du)
+            cons += [u[k] >= u_min, u[k] <= u_max]
+            if y_min is not None:
+                cons += [y[k] >= y_min]
+            if y_max is not None:
+                cons += [y[k] <= y_max]
+        for k in range(n - 1):
+            if cfg.lambda_a == 0:
+                break
+            prev = self.y_ini[t - 1] if k == 0 else y[k - 1]
+            d2 = y[k + 1] - 2 * y[k] + prev  # dt^2 a_k, scaled after the norm
+            cost += cfg.lambda_a * rate(d2) / cfg.dt ** (4 if quad else 2)
+        if cfg.lambda_g > 0:
+            cost += cfg.lambda_g * norm(g)
+        self.prob = cp.Problem(cp.Minimize(cost), cons)
+        self.g, self.u, self.y = g, u, y
+
+    def solve(self, u_ini, y_ini, r, u_ref=None):
+        """Clarabel on one instance: (status, value, g, u, y)."""
+        self.u_ini.value, self.y_ini.value, self.r.value = u_ini, y_ini, r
+        self.u_ref.value = np.zeros(self.u_ref.shape) if u_ref is None else (
+            np.broadcast_to(u_ref, self.u_ref.shape)
+        )
+        try:
+            self.prob.solve(
+                solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10
+            )
+        except cp.error.SolverError:
+            return "failed", math.nan, None, None, None
+        return self.prob.status, float(self.prob.value), self.g.value, self.u.value, self.y.value
 
 
 def solve_reference(
     data, cfg, Q, R, u_ini, y_ini, r, u_min, u_max, y_min=None, y_max=None, u_ref=None
 ):
-    """Return (cost, u, y, g) of the section-4 problem written directly from the formula."""
-    n, t, m, p = cfg.n, cfg.t_ini, data.m, data.p
-    u_ref = np.zeros((n, m)) if u_ref is None else np.broadcast_to(u_ref, (n, m))
-    g = cp.Variable(data.columns)
-    u = cp.Variable((n, m))
-    y = cp.Variable((n, p))
-    cons = [
-        data.Up @ g == u_ini.reshape(-1),
-        data.Uf @ g == cp.vec(u, order="C"),
-        data.Yf @ g == cp.vec(y, order="C"),
-    ]
-    cost = 0
-    rate = cp.sum_squares if cfg.rate_norm == "l2" else cp.norm_inf
+    """Clarabel on the problem written from the formula: (status, value, g, u, y)."""
+    return ReferenceProblem(data, cfg, Q, R, u_min, u_max, y_min, y_max).solve(
+        u_ini, y_ini, r, u_ref
+    )
+
+
+_CACHE: dict = {}
+
+
+def _feasible(ctrl, g, u_ini, y_ini, output_bounds):
+    """g corrected (least norm) onto Up g = u_ini, Yp g = y_ini (if hard) and the bounds it
+    touches or crosses, held at the bound."""
+    d, cfg = ctrl.data, ctrl.config
+    rows, rhs = [d.Up], [u_ini.reshape(-1)]
     if cfg.lambda_y == math.inf:
-        cons.append(data.Yp @ g == y_ini.reshape(-1))
-    else:
-        sigma = cp.Variable(t * p)
-        cons.append(data.Yp @ g == y_ini.reshape(-1) + sigma)
-        norm = cp.sum_squares if cfg.sigma_norm == "l2" else cp.norm1
-        cost += cfg.lambda_y * norm(sigma)
-    for k in range(n):
-        cost += cp.quad_form(y[k] - r[k], Q) + cp.quad_form(u[k] - u_ref[k], R)
-        du = u[k] - (u_ini[-1] if k == 0 else u[k - 1])
-        cost += cfg.lambda_u * rate(du)
-        cons += [u[k] >= u_min, u[k] <= u_max]
-        if y_min is not None:
-            cons += [y[k] >= y_min]
-        if y_max is not None:
-            cons += [y[k] <= y_max]
-    for k in range(n - 1):
-        prev = y_ini[-1] if k == 0 else y[k - 1]
-        d2 = y[k + 1] - 2 * y[k] + prev  # dt^2 a_k, scaled after the norm (Clarabel: accurate)
-        cost += cfg.lambda_a * rate(d2) / cfg.dt ** (4 if cfg.rate_norm == "l2" else 2)
-    cost += cfg.lambda_g * (cp.sum_squares(g) if cfg.g_norm == "l2" else cp.norm1(g))
-    prob = cp.Problem(cp.Minimize(cost), cons)
-    prob.solve(solver=cp.CLARABEL, tol_gap_abs=1e-10, tol_gap_rel=1e-10, tol_feas=1e-10)
-    assert prob.status == cp.OPTIMAL, prob.status
-    return float(prob.value), u.value, y.value, g.value
+        rows.append(d.Yp)
+        rhs.append(y_ini.reshape(-1))
+    boxes = [(d.Uf, ctrl.u_min, ctrl.u_max)]
+    if output_bounds:
+        boxes.append((d.Yf, ctrl.y_min, ctrl.y_max))
+    for M, lo, hi in boxes:
+        lo, hi = np.tile(lo, cfg.n), np.tile(hi, cfg.n)
+        w = M @ g
+        with np.errstate(invalid="ignore"):
+            near = (w >= hi - 1e-7 * (1 + np.abs(hi))) | (w <= lo + 1e-7 * (1 + np.abs(lo)))
+        rows.append(M[near])
+        rhs.append(np.clip(w, lo, hi)[near])
+    E, b = np.vstack(rows), np.concatenate(rhs)
+    return g - np.linalg.lstsq(E, E @ g - b, rcond=None)[0]
+
+
+def reference(ctrl, u_ini, y_ini, r, output_bounds=False, u_ref=None) -> Reference:
+    """The oracle for a DeePC instance's configured problem (weights and bounds resolved)."""
+    key = (id(ctrl), output_bounds)
+    if key not in _CACHE or _CACHE[key][0] is not ctrl:
+        _CACHE.clear()  # one controller at a time: tests build many
+        _CACHE[key] = (ctrl, ReferenceProblem(
+            ctrl.data, ctrl.config, ctrl.Q, ctrl.R, ctrl.u_min, ctrl.u_max,
+            ctrl.y_min if output_bounds else None, ctrl.y_max if output_bounds else None,
+        ))  # fmt: skip
+    status, value, g, _, _ = _CACHE[key][1].solve(u_ini, y_ini, r, u_ref)
+    if g is None:
+        return Reference(math.inf, math.nan, status, math.inf, None, None, None)
+    d, cfg = ctrl.data, ctrl.config
+    g = _feasible(ctrl, np.asarray(g), u_ini, y_ini, output_bounds)
+    u, y = (d.Uf @ g).reshape(cfg.n, -1), (d.Yf @ g).reshape(cfg.n, -1)
+    sigma = (d.Yp @ g).reshape(cfg.t_ini, -1) - y_ini
+    upper = ctrl.cost_of(u_ini, y_ini, r, g, u, y, sigma, u_ref)
+    box = max(
+        float((u - ctrl.u_max).max()), float((ctrl.u_min - u).max()), 0.0
+    )  # what the correction could not remove
+    if output_bounds:
+        box = max(box, float((y - ctrl.y_max).max()), float((ctrl.y_min - y).max()))
+    if box > 1e-9:
+        upper = math.inf  # not a feasible point: no upper bound
+    unc = 1e-9 * (1 + abs(value)) if status == cp.OPTIMAL else REDUCED_TOL * (1 + abs(value))
+    if status not in (cp.OPTIMAL, cp.OPTIMAL_INACCURATE):
+        unc = math.inf
+    return Reference(upper, value, status, unc, g, u, y)
+
+
+def assert_matches_reference(ctrl, sol, call, rtol=1e-6, output_bounds=False, u_ref=None):
+    """A certified solution is at most rtol (relative) above the oracle's feasible point and
+    not below the oracle's optimum by more than Clarabel certifies; returns the Reference."""
+    ref = reference(ctrl, *call, output_bounds=output_bounds, u_ref=u_ref)
+    scale = max(1.0, abs(ref.value) if math.isfinite(ref.value) else abs(sol.cost))
+    assert sol.cost <= ref.upper + rtol * scale, (sol.cost, ref.upper, ref.status)
+    if math.isfinite(ref.uncertainty):
+        assert sol.cost >= ref.value - ref.uncertainty - rtol * scale, (sol.cost, ref.value)
+    return ref
+
+
+def assert_feasible(ctrl, sol, u_ini, y_ini, atol=1e-7):
+    """The plan is the data equations' trajectory of sol.g, inside the bounds."""
+    d = ctrl.data
+    scale = 1.0 + np.abs(u_ini).max()
+    np.testing.assert_allclose(d.Up @ sol.g, u_ini.reshape(-1), atol=atol * scale)
+    np.testing.assert_allclose(d.Uf @ sol.g, sol.u.reshape(-1), atol=atol * scale)
+    np.testing.assert_allclose(d.Yf @ sol.g, sol.y.reshape(-1), atol=atol * (1 + np.abs(sol.y).max()))
+    assert np.all(sol.u <= ctrl.u_max + 1e-12) and np.all(sol.u >= ctrl.u_min - 1e-12)
 
 
 def random_lti_trajectory(seed, m=2, p=2, nx=4, T=90, noise=0.01):
@@ -64,12 +193,30 @@ def random_lti_trajectory(seed, m=2, p=2, nx=4, T=90, noise=0.01):
     return u, y, rng
 
 
-def solve_reference_of(ctrl, u_ini, y_ini, r, output_bounds=False, u_ref=None):
-    """solve_reference with the weights and bounds a DeePC instance resolved from its config."""
-    return solve_reference(
-        ctrl.data, ctrl.config, ctrl.Q, ctrl.R, u_ini, y_ini, r, ctrl.u_min, ctrl.u_max,
-        ctrl.y_min if output_bounds else None, ctrl.y_max if output_bounds else None, u_ref,
-    )  # fmt: skip
+class Pulley:
+    """The three-pulley system of Campi, Lecchini & Savaresi 2003 (PyDeePC's example plant):
+    num [0.28261, 0.50666], den [1, -1.41833, 1.58939, -1.31608, 0.88642], dt 0.05 s."""
+
+    NUM = (0.28261, 0.50666)
+    DEN = (1.0, -1.41833, 1.58939, -1.31608, 0.88642)
+
+    def __init__(self):
+        a = np.asarray(self.DEN[1:])
+        nx = a.size
+        self.A = np.zeros((nx, nx))
+        self.A[0] = -a
+        self.A[1:, :-1] = np.eye(nx - 1)
+        self.B = np.zeros(nx)
+        self.B[0] = 1.0
+        self.C = np.zeros(nx)  # y_k = 0.28261 u_{k-3} + 0.50666 u_{k-4}
+        self.C[nx - len(self.NUM) :] = self.NUM
+        self.x = np.zeros(nx)
+
+    def output(self) -> float:
+        return float(self.C @ self.x)
+
+    def step(self, u: float) -> None:
+        self.x = self.A @ self.x + self.B * float(u)
 
 
 def two_link_closed_loop(ctrl, t_ini, n, steps, reset_each_step=False, break_at=None):
