@@ -81,8 +81,10 @@ class ReferenceProblem:
     def solve(self, u_ini, y_ini, r, u_ref=None):
         """Clarabel on one instance: (status, value, g, u, y)."""
         self.u_ini.value, self.y_ini.value, self.r.value = u_ini, y_ini, r
-        self.u_ref.value = np.zeros(self.u_ref.shape) if u_ref is None else (
-            np.broadcast_to(u_ref, self.u_ref.shape)
+        self.u_ref.value = (
+            np.zeros(self.u_ref.shape)
+            if u_ref is None
+            else (np.broadcast_to(u_ref, self.u_ref.shape))
         )
         try:
             self.prob.solve(
@@ -174,7 +176,9 @@ def assert_feasible(ctrl, sol, u_ini, y_ini, atol=1e-7):
     scale = 1.0 + np.abs(u_ini).max()
     np.testing.assert_allclose(d.Up @ sol.g, u_ini.reshape(-1), atol=atol * scale)
     np.testing.assert_allclose(d.Uf @ sol.g, sol.u.reshape(-1), atol=atol * scale)
-    np.testing.assert_allclose(d.Yf @ sol.g, sol.y.reshape(-1), atol=atol * (1 + np.abs(sol.y).max()))
+    np.testing.assert_allclose(
+        d.Yf @ sol.g, sol.y.reshape(-1), atol=atol * (1 + np.abs(sol.y).max())
+    )
     assert np.all(sol.u <= ctrl.u_max + 1e-12) and np.all(sol.u >= ctrl.u_min - 1e-12)
 
 

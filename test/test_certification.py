@@ -166,7 +166,9 @@ def test_blas_threads_are_bounded_during_the_solve_whatever_the_process_says(mon
     solve = solvers.DenseBackend.solve
 
     def blas():
-        return {i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"}
+        return {
+            i["filepath"]: i["num_threads"] for i in threadpool_info() if i["user_api"] == "blas"
+        }
 
     def spy(self, *a, **kw):
         seen.append(blas())
@@ -178,7 +180,9 @@ def test_blas_threads_are_bounded_during_the_solve_whatever_the_process_says(mon
     with threadpool_limits(limits=2, user_api="blas"):
         before = blas()
         for threads in (1, 2):
-            DeePC(data, _config("thesis", "dense", blas_threads=threads)).solve(z, z, np.ones((N, 1)))
+            DeePC(data, _config("thesis", "dense", blas_threads=threads)).solve(
+                z, z, np.ones((N, 1))
+            )
         after = blas()
     assert seen and set(seen[0].values()) == {1}
     assert seen[1] == before  # 2 threads: what the process allows under its limit of 2

@@ -5,7 +5,7 @@ import math
 
 import numpy as np
 import pytest
-from deepc_reference import random_lti_trajectory, solve_reference_of
+from deepc_reference import assert_matches_reference, random_lti_trajectory
 
 from deepc_ros.core.deepc import DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
@@ -18,9 +18,9 @@ def _random_lti_data(seed, m=2, p=2, nx=4, T=90, t_ini=4, n=6, noise=0.01):
     return HankelData.from_trajectories(u, y, t_ini, n, dt=0.05), u, y, rng
 
 
-L2_SIGMA_G = dict(sigma_norm="l2", g_norm="l2")
-ALL_L2 = dict(**L2_SIGMA_G, rate_norm="l2")
-QUADRATIC = dict(lambda_g=0.5, lambda_y=30.0, lambda_u=5.0, lambda_a=1e-3, ub=0.3, **ALL_L2)
+QUADRATIC = dict(
+    lambda_g=0.5, lambda_y=30.0, lambda_u=5.0, lambda_a=1e-3, ub=0.3, problem="quadratic"
+)
 CASES = [
     # lambda_g, lambda_y, lambda_u, lambda_a, u_bound, y_bounds
     dict(lambda_g=0.5, lambda_y=3.0, lambda_u=1.0, lambda_a=1e-3, ub=0.3),
@@ -28,23 +28,16 @@ CASES = [
     dict(lambda_g=0.0, lambda_y=math.inf, lambda_u=0.5, lambda_a=0.0, ub=0.01, T=90),
     dict(lambda_g=1.0, lambda_y=0.0, lambda_u=0.0, lambda_a=5e-3, ub=0.3),
     dict(lambda_g=0.3, lambda_y=20.0, lambda_u=0.5, lambda_a=1e-3, ub=1.0, yb=(-0.5, 1.2)),
-    # the noise option: lambda_y ||sigma||_2^2 instead of the l1 slack
-    dict(lambda_g=0.5, lambda_y=30.0, lambda_u=1.0, lambda_a=1e-3, ub=0.3, sigma_norm="l2"),
-    # the squared g option: lambda_g ||g||_2^2 instead of the l1 regularizer
-    dict(lambda_g=0.5, lambda_y=3.0, lambda_u=1.0, lambda_a=1e-3, ub=0.3, g_norm="l2"),
-    # both squared options together
-    dict(lambda_g=2.0, lambda_y=30.0, lambda_u=0.2, lambda_a=1e-2, ub=0.5, **L2_SIGMA_G),
-    # squared rate terms (lambda_u ||du_k||^2, lambda_a ||a_k||^2) with the l1 terms: the IPM
-    dict(lambda_g=0.5, lambda_y=3.0, lambda_u=5.0, lambda_a=1e-4, ub=0.3, rate_norm="l2"),
     # every term squared: the quadratic active-set solver, also with output bounds
     QUADRATIC,
+    dict(QUADRATIC, lambda_g=2.0, lambda_u=0.2, lambda_a=1e-2, ub=0.5),
     dict(QUADRATIC, yb=(-0.5, 1.2)),
 ]
 
 
 @pytest.mark.parametrize("case", range(len(CASES)))
 @pytest.mark.parametrize("seed", [0, 1])
-def test_solution_matches_independent_clarabel_formulation(case, seed):
+def test_solution_matches_the_independent_formulation(case, seed):
     c = CASES[case]
     # tall data (36 columns for 40 rows) unless the case says otherwise: g cannot fit
     # everything, so sigma is exercised; hard sigma = 0 needs wide data to stay feasible
@@ -64,28 +57,24 @@ def test_solution_matches_independent_clarabel_formulation(case, seed):
         u_max=c["ub"],
         y_min=None if yb is None else yb[0],
         y_max=None if yb is None else yb[1],
-        sigma_norm=c.get("sigma_norm", "l1"),
-        g_norm=c.get("g_norm", "l1"),
-        rate_norm=c.get("rate_norm", "inf"),
+        problem=c.get("problem", "thesis"),
     )
     ctrl = DeePC(d, cfg)
     u_ini, y_ini = u[-4:], y[-4:]
     r = np.tile(rng.uniform(1.0, 2.0, size=2), (6, 1))
     sol = ctrl.solve(u_ini, y_ini, r)
     assert sol.status == "solved"
-    quadratic = {c.get(k) for k in ("sigma_norm", "g_norm", "rate_norm")} == {"l2"}
+    quadratic = c.get("problem") == "quadratic"
     assert (sol.info.get("quadratic") == "solved") == quadratic  # the active-set solver
     assert sol.u.shape == (6, 2) and sol.y.shape == (6, 2) and sol.sigma.shape == (4, 2)
     assert sol.g.shape == (d.columns,) and sol.solve_time > 0
-    ref_cost, ref_u, ref_y, ref_g = solve_reference_of(
-        ctrl, u_ini, y_ini, r, output_bounds=yb is not None
+    # not worse than the oracle's (exactly feasible) point, not better than its optimum
+    ref = assert_matches_reference(
+        ctrl, sol, (u_ini, y_ini, r), rtol=1e-6, output_bounds=yb is not None
     )
-    assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
     # the cost function itself is the section-4 objective: it reproduces CVXPY's value
-    ref_sigma = (d.Yp @ ref_g).reshape(4, 2) - y_ini
-    assert ctrl.cost_of(u_ini, y_ini, r, ref_g, ref_u, ref_y, ref_sigma) == pytest.approx(
-        ref_cost, rel=1e-6
-    )
+    if ref.status == "optimal":
+        assert ref.upper == pytest.approx(ref.value, rel=1e-6)
     # the instance really exercises the terms under test
     assert np.any(np.isclose(np.abs(sol.u), c["ub"], atol=1e-6)), "no active input bound"
     if 0 < c["lambda_y"] < math.inf:

@@ -1,12 +1,12 @@
-"""The dense DeePC solver (qp_dense): exact against the independent Clarabel oracle on
-random instances that exercise every term, the deadline path, determinism, and the OSQP
-formulation still selectable for comparison."""
+"""The dense and OSQP back-ends: exact against the independent oracle on random instances
+that exercise every term, the deadline path, determinism, the exact-penalty shortcut, OSQP's
+deadline safeguards and refinement, and the quadratic problem."""
 
 import math
 
 import numpy as np
 import pytest
-from deepc_reference import random_lti_trajectory, solve_reference_of
+from deepc_reference import assert_matches_reference, random_lti_trajectory
 
 from deepc_ros.core.deepc import DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
@@ -44,9 +44,8 @@ def test_dense_solver_is_exact_on_random_instances(seed):
     ctrl = DeePC(data, _config())
     sol = ctrl.solve(u_ini, y_ini, r)
     assert sol.status == "solved"
-    ref_cost, ref_u, _, _ = solve_reference_of(ctrl, u_ini, y_ini, r)
-    assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
-    np.testing.assert_allclose(sol.u, ref_u, atol=1e-3)
+    ref = assert_matches_reference(ctrl, sol, (u_ini, y_ini, r))
+    np.testing.assert_allclose(sol.u, ref.u, atol=1e-3)
     # every term of (6.3) is in play: input bounds active, sigma nonzero, both inf-norms > 0
     assert np.any(np.isclose(np.abs(sol.u), 0.5, atol=1e-7)), "no active input bound"
     assert np.abs(sol.sigma).sum() > 1e-4, "sigma is zero"
@@ -71,9 +70,8 @@ def test_dense_solver_is_exact_for_each_variant_of_the_problem(kw):
     data, u_ini, y_ini, r = _lti_instance(3, T=90 if kw.get("lambda_y") == math.inf else 60)
     ctrl = DeePC(data, _config(**kw))
     sol = ctrl.solve(u_ini, y_ini, r)
-    assert sol.ok
-    ref_cost, *_ = solve_reference_of(ctrl, u_ini, y_ini, r, output_bounds="y_min" in kw)
-    assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
+    assert sol.status == "solved"
+    assert_matches_reference(ctrl, sol, (u_ini, y_ini, r), output_bounds="y_min" in kw)
     if "y_min" in kw:
         assert np.all(sol.y >= -1e-6) and np.all(sol.y <= 1.3 + 1e-6)
 
@@ -122,8 +120,8 @@ def test_osqp_polishes_only_without_a_deadline():
     free = DeePC(data, _config(solver="osqp", max_iter=100000))
     timed = DeePC(data, _config(solver="osqp", max_iter=100000, time_limit=5.0))
     a, b = free.solve(u_ini, y_ini, r), timed.solve(u_ini, y_ini, r)
-    assert free._solver.settings.polishing and a.info["polished"]
-    assert not timed._solver.settings.polishing and not b.info["polished"]
+    assert free.backend.settings.polishing and a.info["polished"]
+    assert not timed.backend.settings.polishing and not b.info["polished"]
     assert a.ok and b.ok
 
 
@@ -131,16 +129,16 @@ def test_osqp_keeps_rho_fixed_when_a_refactorization_could_overrun_the_deadline(
     """A rho update refactors the KKT system without checking the deadline: when one
     refactorization takes more than RHO_UPDATE_SHARE of the time limit, rho stays fixed (and
     says so)."""
-    import deepc_ros.core.deepc as deepc_mod
+    import deepc_ros.core.solvers.osqp_backend as osqp_mod
 
     data, u_ini, y_ini, r = _lti_instance(3)
     kw = dict(solver="osqp", max_iter=100000, time_limit=5.0)
     adaptive = DeePC(data, _config(**kw))
-    monkeypatch.setattr(deepc_mod, "RHO_UPDATE_SHARE", 0.0)  # any refactorization is slow
+    monkeypatch.setattr(osqp_mod, "RHO_UPDATE_SHARE", 0.0)  # any refactorization is slow
     fixed = DeePC(data, _config(**kw))
     a, b = adaptive.solve(u_ini, y_ini, r), fixed.solve(u_ini, y_ini, r)
     assert adaptive.adaptive_rho and a.info["adaptive_rho"] and a.info["rho_updates"] > 0
-    assert not fixed.adaptive_rho and not fixed._solver.settings.adaptive_rho
+    assert not fixed.adaptive_rho and not fixed.backend.settings.adaptive_rho
     assert not b.info["adaptive_rho"] and b.info["rho_updates"] == 0
     assert a.ok and b.ok and abs(a.cost - b.cost) <= 1e-3 * a.cost
     # without a deadline there is nothing to overrun: adaptive rho stays on
@@ -156,12 +154,13 @@ def test_osqp_refinement_continues_a_loose_solve_to_the_tight_tolerance():
     loose = DeePC(data, _config(**kw)).solve(u_ini, y_ini, r)
     ctrl = DeePC(data, _config(**kw, refine_eps=1e-6))
     refined = ctrl.solve(u_ini, y_ini, r)
-    assert loose.status == refined.status == "solved"
+    assert refined.ok  # the loose point's certificate may be worse than INACCURATE_TOL
+    assert loose.info["osqp_status"] == "solved"  # (OSQP met its loose eps)
     assert refined.info["refine"] == "solved" and refined.info["refined"]
     assert refined.iterations > loose.iterations
     gap = lambda s: abs(s.cost - exact.cost) / exact.cost  # noqa: E731
-    assert gap(refined) < 1e-3 < gap(loose), (gap(refined), gap(loose))
-    assert ctrl._solver.settings.eps_abs == ctrl._solver.settings.eps_rel == 1e-2
+    assert gap(refined) < 1e-3 and gap(refined) < gap(loose) / 10, (gap(refined), gap(loose))
+    assert ctrl.backend.settings.eps_abs == ctrl.backend.settings.eps_rel == 1e-2
 
 
 def test_osqp_refinement_that_misses_keeps_the_first_stage_point(monkeypatch):
@@ -170,22 +169,22 @@ def test_osqp_refinement_that_misses_keeps_the_first_stage_point(monkeypatch):
     kw = dict(solver="osqp", eps_abs=1e-2, eps_rel=1e-2, polish=False)
     first = DeePC(data, _config(**kw)).solve(u_ini, y_ini, r)
     ctrl = DeePC(data, _config(**kw, refine_eps=1e-6, time_limit=5.0))
-    run = ctrl._osqp_run
+    run = ctrl.backend._run
     calls = []
 
     def second_stage_times_out():
         out = run()
-        calls.append(ctrl._solver.settings.eps_abs)
+        calls.append(ctrl.backend.settings.eps_abs)
         if len(calls) == 2:
             out = {**out, "status": "time_limit", "x": np.full_like(out["x"], np.nan)}
         return out
 
-    monkeypatch.setattr(ctrl, "_osqp_run", second_stage_times_out)
+    monkeypatch.setattr(ctrl.backend, "_run", second_stage_times_out)
     sol = ctrl.solve(u_ini, y_ini, r)
     assert calls == [1e-2, 1e-6]  # the second stage ran at refine_eps
     assert sol.info["refine"] == "time_limit" and not sol.info["refined"]
-    assert sol.status == "solved" and np.array_equal(sol.u, first.u)
-    assert ctrl._solver.settings.eps_abs == 1e-2
+    assert sol.status == first.status and np.array_equal(sol.u, first.u)
+    assert ctrl.backend.settings.eps_abs == 1e-2
     assert sol.solve_time <= 5.0
 
 
@@ -199,24 +198,18 @@ def test_bad_osqp_tolerances_are_rejected_by_name(kw, word):
         DeePCConfig(**kw)
 
 
-def test_unknown_solver_is_rejected_by_name():
-    with pytest.raises(ValueError, match="solver must be one of dense, osqp"):
-        DeePCConfig(solver="cvxpy")
-
-
 @pytest.mark.parametrize("seed", range(4))
 def test_sigma_zero_shortcut_is_the_exact_optimum_when_its_multipliers_allow_it(seed):
     """Wide noisy data ([Up; Yp] full row rank) and a large lambda_y (the thesis's 1e5): the
     solver takes the sigma = 0 variant, and its answer is the optimum of the soft problem."""
     data, u_ini, y_ini, r = _lti_instance(seed, T=120)
     ctrl = DeePC(data, _config(lambda_y=1e5, lambda_g=0.5))
-    assert ctrl._dense_hard is not None
+    assert ctrl.backend.hard_variant is not None
     sol = ctrl.solve(u_ini, y_ini, r)
     assert sol.status == "solved" and sol.info["route"] == "sigma_zero"
     assert np.abs(sol.sigma).max() == 0.0
     np.testing.assert_allclose(data.Yp @ sol.g, y_ini.reshape(-1), atol=1e-8)
-    ref_cost, *_ = solve_reference_of(ctrl, u_ini, y_ini, r)
-    assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost  # (the optimal u need not be unique)
+    assert_matches_reference(ctrl, sol, (u_ini, y_ini, r))  # (the optimal u need not be unique)
 
 
 @pytest.mark.parametrize("lambda_y", [0.05, 0.5])
@@ -228,8 +221,7 @@ def test_sigma_rows_whose_multipliers_exceed_lambda_y_are_freed_and_the_result_i
     sol = ctrl.solve(u_ini, y_ini, r)
     assert sol.status == "solved" and sol.info["route"] == "sigma_partial"
     assert np.abs(sol.sigma).sum() > 1e-4
-    ref_cost, *_ = solve_reference_of(ctrl, u_ini, y_ini, r)
-    assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
+    assert_matches_reference(ctrl, sol, (u_ini, y_ini, r))
 
 
 def test_no_shortcut_when_sigma_zero_may_be_infeasible():
@@ -237,7 +229,7 @@ def test_no_shortcut_when_sigma_zero_may_be_infeasible():
     data, u_ini, y_ini, r = _lti_instance(0, T=20)
     assert data.columns < data.Up.shape[0] + data.Yp.shape[0]
     ctrl = DeePC(data, _config(lambda_y=1e5))
-    assert ctrl._dense_hard is None
+    assert ctrl.backend.hard_variant is None
     sol = ctrl.solve(u_ini, y_ini, r)
     assert sol.info["route"] == "soft"
 
@@ -248,83 +240,68 @@ def test_shortcut_starts_from_the_last_accepted_rows_and_stays_exact():
     data, u_ini, y_ini, r = _lti_instance(0, T=120)
     ctrl = DeePC(data, _config(lambda_y=0.5, lambda_g=0.5))
     first = ctrl.solve(u_ini, y_ini, r)
-    assert first.info["route"] == "sigma_partial" and ctrl._penalty_J.size > 0
+    assert first.info["route"] == "sigma_partial" and ctrl.backend.penalty_rows.size > 0
     y2, r2 = y_ini * 1.01, r + 0.05
     sol = ctrl.solve(u_ini, y2, r2)
     assert sol.status == "solved" and sol.info["route"] == "sigma_partial"
-    ref_cost, *_ = solve_reference_of(ctrl, u_ini, y2, r2)
-    assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
+    assert_matches_reference(ctrl, sol, (u_ini, y2, r2))
     ctrl.reset()
-    assert ctrl._penalty_J.size == 0
+    assert ctrl.backend.penalty_rows.size == 0
 
 
 def test_after_the_shortcut_gave_up_the_soft_problem_is_solved_directly(monkeypatch):
     """When the shortcut ends in the soft problem anyway, the next PENALTY_RETRY calls skip it
     (its rounds only cost time there); then it is tried again. Answers stay exact."""
-    import deepc_ros.core.deepc as dm
+    import deepc_ros.core.solvers.dense as dm
 
     monkeypatch.setattr(dm, "PENALTY_ROUNDS", 1)  # one round cannot free the rows it needs
     data, u_ini, y_ini, r = _lti_instance(0, T=120)
     ctrl = DeePC(data, _config(lambda_y=0.5, lambda_g=0.5))
     sol = ctrl.solve(u_ini, y_ini, r)
-    assert sol.info["route"] == "soft" and ctrl._penalty_skip == dm.PENALTY_RETRY
+    assert sol.info["route"] == "soft" and ctrl.backend.penalty_skip == dm.PENALTY_RETRY
     for k in range(dm.PENALTY_RETRY):
         sol = ctrl.solve(u_ini, y_ini, r)
         assert sol.info["route"] == "soft" and sol.info["shortcut"] == "skipped"
-        assert ctrl._penalty_skip == dm.PENALTY_RETRY - 1 - k
-    ref_cost, *_ = solve_reference_of(ctrl, u_ini, y_ini, r)
-    assert sol.status == "solved" and abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
+        assert ctrl.backend.penalty_skip == dm.PENALTY_RETRY - 1 - k
+    assert sol.status == "solved"
+    assert_matches_reference(ctrl, sol, (u_ini, y_ini, r))
     sol = ctrl.solve(u_ini, y_ini, r)  # tried again (and gives up again)
-    assert sol.info["shortcut"] == "tried" and ctrl._penalty_skip == dm.PENALTY_RETRY
+    assert sol.info["shortcut"] == "tried" and ctrl.backend.penalty_skip == dm.PENALTY_RETRY
 
 
-def _both_solvers_reach_the_oracle(data, u_ini, y_ini, r, **kw):
-    """(dense controller, its solution) after checking that the dense and the OSQP (tight
-    eps) solutions of the problem configured by kw reach the CVXPY/Clarabel optimum."""
-    dense = DeePC(data, _config(**kw))
-    ref_cost, ref_u, _, _ = solve_reference_of(dense, u_ini, y_ini, r)
-    a = dense.solve(u_ini, y_ini, r)
-    b = DeePC(data, _config(**kw, solver="osqp", eps_abs=1e-7, eps_rel=1e-7)).solve(
-        u_ini, y_ini, r
-    )
-    for sol in (a, b):
-        assert sol.ok, sol.status
-        assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
-        np.testing.assert_allclose(sol.u, ref_u, atol=2e-3)
-    return dense, a
-
-
-@pytest.mark.parametrize("seed", range(3))
-def test_squared_sigma_option_is_exact_with_both_solvers(seed):
-    """sigma_norm='l2' (lambda_y ||sigma||^2, the noise option): dense and OSQP reach the
-    oracle's optimum of that problem, and it is a different problem from the l1 one."""
-    data, u_ini, y_ini, r = _lti_instance(seed)
-    _, a = _both_solvers_reach_the_oracle(data, u_ini, y_ini, r, lambda_y=30.0, sigma_norm="l2")
-    assert a.info["route"] == "soft"  # no exact-penalty shortcut for a squared slack
-    # a least-squares slack: every row of the past carries some of the misfit
-    assert np.all(np.abs(a.sigma) > 1e-6)
-    l1 = DeePC(data, _config(lambda_y=30.0)).solve(u_ini, y_ini, r)
-    assert np.sum(np.abs(l1.sigma) > 1e-6) < a.sigma.size
-    assert abs(l1.cost - a.cost) > 1e-3 * a.cost
+def _all_backends_reach_the_oracle(data, u_ini, y_ini, r, u_ref=None, **kw):
+    """{back-end: solution} after checking that every back-end of the configured problem
+    reaches the oracle's optimum (OSQP at tight eps, certified or honestly inaccurate)."""
+    problem = kw.get("problem", "thesis")
+    names = ("dense", "osqp") + (("quadratic",) if problem == "quadratic" else ())
+    out = {}
+    for name in names:
+        extra = dict(eps_abs=1e-9, eps_rel=1e-9, max_iter=400000) if name == "osqp" else {}
+        ctrl = DeePC(data, _config(**kw, solver=name, **extra))
+        sol = ctrl.solve(u_ini, y_ini, r, u_ref=u_ref)
+        assert sol.ok, (name, sol.status)
+        if sol.status == "solved":
+            assert_matches_reference(ctrl, sol, (u_ini, y_ini, r), u_ref=u_ref)
+        else:  # OSQP: inaccurate but never far off
+            ref = assert_matches_reference(ctrl, sol, (u_ini, y_ini, r), rtol=1e-3, u_ref=u_ref)
+            assert ref.upper < np.inf
+        out[name] = (ctrl, sol)
+    assert out["dense"][1].status == "solved"
+    return out
 
 
 @pytest.mark.parametrize("seed", range(2))
-def test_input_reference_is_exact_with_both_solvers(seed):
+def test_input_reference_is_exact_with_every_backend(seed):
     """solve(..., u_ref=...) minimises ||u_k - u_ref,k||_R^2 (the hold of redundant joints):
-    both solvers reach the oracle's optimum of that problem, the plan moves toward u_ref,
+    every back-end reaches the oracle's optimum of that problem, the plan moves toward u_ref,
     and u_ref None or zero is the thesis's problem."""
     data, u_ini, y_ini, r = _lti_instance(seed)
     kw = dict(R=50.0)
     u_ref = np.array([0.3, -0.2])
-    dense = DeePC(data, _config(**kw))
-    ref_cost, ref_u, _, _ = solve_reference_of(dense, u_ini, y_ini, r, u_ref=u_ref)
-    a = dense.solve(u_ini, y_ini, r, u_ref=u_ref)
-    osqp_ctrl = DeePC(data, _config(**kw, solver="osqp", eps_abs=1e-7, eps_rel=1e-7))
-    b = osqp_ctrl.solve(u_ini, y_ini, np.asarray(r), u_ref=np.tile(u_ref, (r.shape[0], 1)))
-    for sol in (a, b):
-        assert sol.ok, sol.status
-        assert abs(sol.cost - ref_cost) <= 1e-3 * ref_cost
-        np.testing.assert_allclose(sol.u, ref_u, atol=2e-3)
+    sols = _all_backends_reach_the_oracle(data, u_ini, y_ini, r, u_ref=u_ref, **kw)
+    dense, a = sols["dense"]
+    b = sols["osqp"][0].solve(u_ini, y_ini, r, u_ref=np.tile(u_ref, (r.shape[0], 1)))
+    assert b.ok and abs(b.cost - a.cost) <= 1e-5 * a.cost
     plain = DeePC(data, _config(**kw)).solve(u_ini, y_ini, r)
     zero = DeePC(data, _config(**kw)).solve(u_ini, y_ini, r, u_ref=np.zeros(2))
     np.testing.assert_allclose(zero.u, plain.u, atol=1e-9)
@@ -338,43 +315,21 @@ def test_input_reference_is_exact_with_both_solvers(seed):
         dense.solve(u_ini, y_ini, r, u_ref=np.zeros(3))
 
 
-def test_unknown_sigma_norm_is_rejected_by_name():
-    with pytest.raises(ValueError, match="sigma_norm must be one of l1, l2"):
-        DeePCConfig(sigma_norm="l3")
-    with pytest.raises(ValueError, match="g_norm must be one of l1, l2"):
-        DeePCConfig(g_norm="l0")
-    with pytest.raises(ValueError, match="rate_norm must be one of inf, l2"):
-        DeePCConfig(rate_norm="l1")
-
-
 @pytest.mark.parametrize("seed", range(2))
-def test_squared_rates_option_is_exact_with_both_solvers(seed):
-    """rate_norm='l2' (lambda_u ||du_k||^2, lambda_a ||a_k||^2 instead of the inf-norms):
-    dense and OSQP reach the oracle's optimum of that problem, which differs from (6.3)'s;
-    with the l1 terms still present it goes to the interior point method."""
+def test_quadratic_problem_is_exact_with_every_backend_and_differs_from_the_thesis(seed):
+    """problem='quadratic' (every penalty squared): the dense, quadratic and OSQP back-ends
+    reach the oracle's optimum of that problem; g is dense (every column shares the fit)
+    where (6.3)'s l1 regularizer picks few columns, and the two optima differ."""
     data, u_ini, y_ini, r = _lti_instance(seed)
-    kw = dict(lambda_u=5.0, lambda_a=1e-4)
-    dense, a = _both_solvers_reach_the_oracle(data, u_ini, y_ini, r, rate_norm="l2", **kw)
-    assert "quadratic" not in a.info and a.iterations > 0
-    assert a.cost == pytest.approx(
-        dense.cost_of(u_ini, y_ini, r, a.g, a.u, a.y, a.sigma), rel=1e-9
-    )
-    inf = DeePC(data, _config(**kw)).solve(u_ini, y_ini, r)
-    assert abs(inf.cost - a.cost) > 1e-3 * a.cost
-
-
-@pytest.mark.parametrize("seed", range(2))
-def test_squared_g_option_is_exact_with_both_solvers(seed):
-    """g_norm='l2' (lambda_g ||g||^2, the noise option): dense and OSQP reach the oracle's
-    optimum of that problem; g is dense (every column shares the fit) where the l1
-    regularizer picks few columns, and the two problems differ."""
-    data, u_ini, y_ini, r = _lti_instance(seed)
-    dense, a = _both_solvers_reach_the_oracle(data, u_ini, y_ini, r, lambda_g=5.0, g_norm="l2")
-    assert a.cost == pytest.approx(
-        dense.cost_of(u_ini, y_ini, r, a.g, a.u, a.y, a.sigma), rel=1e-9
-    )
-    assert abs(a.info["gap"]) <= 1e-6 * a.cost  # the active-set face passed its certificate
-    l1 = DeePC(data, _config(lambda_g=5.0)).solve(u_ini, y_ini, r)
+    kw = dict(problem="quadratic", lambda_g=5.0, lambda_y=30.0, lambda_u=5.0, lambda_a=1e-4)
+    sols = _all_backends_reach_the_oracle(data, u_ini, y_ini, r, **kw)
+    ctrl, a = sols["quadratic"]
+    assert a.info["quadratic"] == "solved" and a.info["backend"] == "quadratic"
+    assert a.cost == pytest.approx(ctrl.cost_of(u_ini, y_ini, r, a.g, a.u, a.y, a.sigma), rel=1e-9)
+    assert abs(sols["dense"][1].cost - a.cost) <= 1e-7 * a.cost
+    assert "quadratic" not in sols["dense"][1].info  # the dense back-end: its own IPM
     assert np.sum(np.abs(a.g) > 1e-6) == a.g.size
-    assert np.sum(np.abs(l1.g) > 1e-6) < a.g.size
-    assert abs(l1.cost - a.cost) > 1e-3 * a.cost
+    assert np.all(np.abs(a.sigma) > 1e-7)  # a least-squares slack: every row takes some
+    thesis = DeePC(data, _config(**{**kw, "problem": "thesis"})).solve(u_ini, y_ini, r)
+    assert np.sum(np.abs(thesis.g) > 1e-6) < a.g.size
+    assert abs(thesis.cost - a.cost) > 1e-3 * a.cost

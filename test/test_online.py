@@ -30,7 +30,7 @@ def _config(**kw):
     args = dict(
         t_ini=T_INI, n=N, dt=0.05, Q=100.0, R=0.01, lambda_g=0.1, lambda_y=1e4,
         lambda_u=0.5, lambda_a=1e-4, u_min=-3.0, u_max=3.0,
-        sigma_norm="l2", g_norm="l2", rate_norm="l2",
+        problem="quadratic",
     )  # fmt: skip
     args.update(kw)
     return DeePCConfig(**args)

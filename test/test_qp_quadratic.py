@@ -1,10 +1,10 @@
-"""The all-quadratic option (sigma, g and rate terms squared) and its active-set solver
+"""The quadratic problem (sigma, g and rate terms squared) and its active-set back-end
 (qp_quadratic): exact in a closed loop against the interior point method and OSQP, warm
 started, deterministic, a feasible point at the deadline, and a clear fallback."""
 
 import numpy as np
 import pytest
-from deepc_reference import solve_reference_of, two_link_closed_loop
+from deepc_reference import assert_matches_reference, two_link_closed_loop
 
 from deepc_ros.core import qp_quadratic
 from deepc_ros.core.deepc import DeePC, DeePCConfig
@@ -40,9 +40,7 @@ def _config(**kw):
         lambda_a=1e-4,
         u_min=-UB,
         u_max=UB,
-        sigma_norm="l2",
-        g_norm="l2",
-        rate_norm="l2",
+        problem="quadratic",
     )
     args.update(kw)
     return DeePCConfig(**args)
@@ -65,7 +63,9 @@ def test_closed_loop_optimum_matches_the_interior_point_method_and_osqp(monkeypa
     assert all(s.status == "solved" and s.info["quadratic"] == "solved" for s in sols)
     assert any(np.any(np.isclose(np.abs(s.u), UB)) for s in sols), "bounds never active"
     osqp = DeePC(data, _config(solver="osqp", eps_abs=1e-9, eps_rel=1e-9, max_iter=400000))
-    monkeypatch.setattr(qp_quadratic.QuadraticQP, "solve", lambda self, v, time_limit=None: None)
+    monkeypatch.setattr(
+        qp_quadratic.QuadraticQP, "solve", lambda self, v, time_limit=None, max_iter=None: None
+    )
     ipm = DeePC(data, _config())
     for sol, call in zip(sols, calls, strict=True):
         a, b = ipm.solve(*call), osqp.solve(*call)
@@ -81,8 +81,7 @@ def test_matches_the_clarabel_oracle_and_is_deterministic():
     sols, calls = _closed_loop(DeePC(data, _config()), steps=12)
     ctrl = DeePC(data, _config())
     for sol, call in zip(sols[::4], calls[::4], strict=True):
-        ref_cost = solve_reference_of(ctrl, *call)[0]
-        assert abs(sol.cost - ref_cost) <= 1e-6 * ref_cost
+        assert_matches_reference(ctrl, sol, call, rtol=1e-6)
     again, _ = _closed_loop(DeePC(data, _config()), steps=12)
     for a, b in zip(sols, again, strict=True):
         assert np.array_equal(a.g, b.g)
@@ -106,7 +105,7 @@ def _qp_and_vectors():
     sols, calls = _closed_loop(ctrl)
     k = next(i for i, s in enumerate(sols) if np.any(np.isclose(np.abs(s.u), UB)))
     u_ini, y_ini, r = calls[k]
-    return ctrl, ctrl._dense["fast"], ctrl._dense_vectors(u_ini, y_ini, r), sols[k]
+    return ctrl, ctrl.backend.main["fast"], ctrl.backend.vectors(u_ini, y_ini, r), sols[k]
 
 
 def test_deadline_returns_a_feasible_point_with_status_time_limit():

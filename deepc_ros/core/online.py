@@ -1,7 +1,7 @@
 """Online data update: DeePC on the artifact's columns plus those of the latest closed loop.
 
 The thesis could not update its Hankel matrix online in real time. With the all-quadratic
-problem (``DeePCConfig`` sigma/g/rate norms 'l2', ``qp_quadratic``) a new controller is built
+problem (``DeePCConfig.problem = 'quadratic'``, ``qp_quadratic``) a new controller is built
 in a few milliseconds, so ``OnlineDeePC`` appends the Hankel columns of the last `window`
 samples of the loop itself (the rows the loop passes as u_ini, y_ini, strung together) to
 the artifact's columns and rebuilds the problem every `every` solves. The recorded data stay

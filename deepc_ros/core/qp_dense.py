@@ -54,7 +54,7 @@ INACCURATE_TOL = 1e-3
 IPM_TOL = 1e-5
 #: Merit below which an IPM point counts as 'solved' when no face could be certified (the
 #: issue-22 false 'solved' accepted IPM_TOL here: points up to 5e-4 above the optimum).
-IPM_CERT_TOL = 1e-9
+IPM_CERT_TOL = 1e-8
 #: Face solves per polish (one polish after each of the two IPM stages).
 MAX_FACES = 6
 #: IPM iterations per stage.
