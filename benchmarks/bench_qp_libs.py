@@ -16,7 +16,7 @@ gaps are relative to a high-accuracy Clarabel solve (bench_solver.clarabel_refer
 cost evaluated with DeePC.cost_of; 'eq' is the largest violation of U_p g = u_ini.
 
 Run:  PYTHONPATH=<dir with piqp, daqp, proxsuite> OPENBLAS_NUM_THREADS=1 \
-      .venv/bin/python benchmarks/bench_qp_libs.py [--steps N] [--sizes 2dof,4dof]
+      .venv/bin/python benchmarks/bench_qp_libs.py [--steps N] [--sizes m545_2dof,0]
       [--only piqp-dense-split,...] [--ref-every K]
 """
 
@@ -353,12 +353,21 @@ def make_backend(name, qp):
 
 
 # ---------------------------------------------------------------------- driver
-def record(key, steps, seed=0, noise=1e-3):
-    """Closed loop driven by the dense solver; (data, controller, instances, dense records)."""
-    sz = bs.SIZES[key]
-    data, _ = bs.make_data(sz, seed, noise)
-    recs, inst, ctrl = bs.closed_loop(sz, data, steps, np.random.default_rng(seed + 1), noise)
-    return sz, data, ctrl, inst, recs
+def record(key, steps, seed=0):
+    """Closed loop of a bench_solver member (e.g. '0', 'm545_2dof') driven by the dense
+    back-end; (member, data, controller, instances, records)."""
+    mem = bs.members(key, seed)[0]
+    cfg = bs.DeePCConfig(**mem.cfg)
+    recs, inst, ctrl = bs.closed_loop(mem, cfg, steps)
+    return mem, mem.data, ctrl, inst, recs
+
+
+def clarabel_cost(ctrl, inst):
+    """The oracle's cost (test/deepc_reference: Clarabel's point made exactly feasible)."""
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "test"))
+    from deepc_reference import reference
+
+    return reference(ctrl, *inst).upper
 
 
 def cost_of_g(ctrl, inst, g):
@@ -377,16 +386,16 @@ def cost_of_g(ctrl, inst, g):
 
 def run_size(key, args, names):
     sz, data, ctrl, inst, _ = record(key, args.steps, args.seed)
-    qp = ctrl._qp
+    qp = ctrl.backend.qp
     print(
-        f"\n## {sz.name}: T_ini = N = {sz.t_ini}, T = {sz.T}, c = {qp.c}, rf = {qp.rf}, "
+        f"\n## {sz.name} ({sz.desc}): c = {qp.c}, rf = {qp.rf}, "
         f"na = {qp.na}, ng = {qp.ng}, re = {qp.re}, steps = {len(inst)}"
     )
     t0 = time.perf_counter()
     idx = list(range(0, len(inst), args.ref_every))
-    ref = {i: bs.clarabel_reference(data, ctrl.config, ctrl, *inst[i]) for i in idx}
+    ref = {i: clarabel_cost(ctrl, inst[i]) for i in idx}
     print(f"(Clarabel references: {len(idx)} in {time.perf_counter() - t0:.0f} s)")
-    vecs = [ctrl._dense_vectors(*x) for x in inst]
+    vecs = [ctrl.backend.vectors(*x) for x in inst]
     rows = []
     # ours: a fresh controller replays the instances (cold start per call, as in the loop)
     ours = DeePC(data, ctrl.config)
@@ -448,7 +457,7 @@ def run_size(key, args, names):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=60)
-    ap.add_argument("--sizes", default="2dof,4dof")
+    ap.add_argument("--sizes", default="m545_2dof,0", help="bench_solver members")
     ap.add_argument(
         "--only",
         default=DEFAULT,

@@ -1,22 +1,19 @@
-"""Solve-time benchmark of exact DeePC (6.3) at the M545 sizes, in closed loop.
+"""Solve-time and accuracy of the DeePC back-ends over a family of instances, in closed loop.
 
-A small kinematic arm (velocity-controlled joints with a first-order lag, forward kinematics
-to the shovel point x, z) provides the data and the plant. For each size the dense solver
-runs a closed loop tracking a circle (warm start from step to step); every instance is
-recorded and replayed, side by side, by the pipeline's OSQP setting (eps 1e-4 refined to
-1e-5 inside a 45 ms deadline, ``SOLVER_SETTINGS``), by the straightforward OSQP formulation
-(``solver="osqp"``) and by the thesis's toolchain, CVXPY with Parameters + OSQP. A
-high-accuracy Clarabel solve of a subset of the instances gives the cost gaps.
+Members (``--members``): random LTI plants (m 1-4, p 1-6, orders 2-50, input delays 0-12
+steps, noise 0-1e-2, data lengths for hr_y 1.5-4, weights over decades; member 0 is the
+issue-22 delayed plant: m 4, delays 9-11, order 48, the thesis M545 weights) at the M545 sizes
+T_ini = N = 25, Q 1000 I, lambda_g 100, lambda_y 1e5, lambda_u = lambda_a = 10, |u| <= 0.5,
+plus 'm545_2dof' / 'm545_4dof' (the simulator with Hankel data from the sample bags).
+Each member runs a closed loop with
+the exact back-end of the problem (``--solver``); its instances are replayed, in the same
+run, through CVXPY + OSQP and CVXPY + Clarabel (Parameters, warm start), and the cost gap of
+each to the best certified cost is reported. Times are per solve, in ms.
 
-``--problem quadratic`` (or ``both``, the default) also benchmarks the all-quadratic variant
-(``sigma_norm``, ``g_norm`` and ``rate_norm`` 'l2' with the same lambdas: a changed problem,
-DeePCConfig), which the dense solver hands to ``qp_quadratic``; its baselines solve that
-same variant.
-
-Run:  .venv/bin/python benchmarks/bench_solver.py [--steps N] [--sizes 4dof,2dof,p6]
-      [--baseline-steps N] [--ref-every K] [--time-limit S] [--repeat R]
-      [--problem thesis|quadratic|both]
-Prints one table per size and problem; numbers are medians over --repeat runs.
+Run:  .venv/bin/python benchmarks/bench_solver.py [--members 0,1,...|lti:K|arm|m545_2dof]
+      [--steps S] [--baseline-steps B] [--problem thesis|quadratic] [--solver NAME]
+      [--blas-threads K] [--osqp-eps E] [--refine-eps E] [--time-limit S] [--seed K]
+Prints one Markdown table, one row per member, and a summary line (docs/solver.md).
 """
 
 from __future__ import annotations
@@ -26,392 +23,402 @@ import math
 import sys
 import time
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 
 from deepc_ros.core.deepc import DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
-from deepc_ros.tools.pipeline import SOLVER_SETTINGS
 
 DT = 0.05
-PIPELINE_DEADLINE = 0.045  # s, the demo's solver deadline (of the 50 ms period)
-#: The all-quadratic variant: every penalty squared (a changed problem, labelled as such).
-QUADRATIC = dict(sigma_norm="l2", g_norm="l2", rate_norm="l2")
-LINKS = (2.85, 1.5, 0.53)  # boom, dipper (+ telescope stroke), shovel [m] (DESIGN.md s. 7)
+M545_WEIGHTS = dict(lambda_g=100.0, lambda_y=1e5, lambda_u=10.0, lambda_a=10.0)
+UB = 0.5
+MAX_COLUMNS = 450  # larger members are capped here (CVXPY's canonicalization dominates)
 
 
-def forward_kinematics(q):
-    """Shovel point (x, z) of boom, dipper, telescope stroke and shovel angle q (4,)."""
-    a1 = q[0]
-    a2 = a1 + q[1]
-    a4 = a2 + q[3]
-    x = LINKS[0] * math.cos(a1) + (LINKS[1] + q[2]) * math.cos(a2) + LINKS[2] * math.cos(a4)
-    z = LINKS[0] * math.sin(a1) + (LINKS[1] + q[2]) * math.sin(a2) + LINKS[2] * math.sin(a4)
-    return np.array([x, z])
+# ---------------------------------------------------------------------- plants
+class LTIPlant:
+    """x+ = A x + B u_delayed, y = C x (+ noise): per-input delays of d_i steps."""
 
+    def __init__(self, A, B, C, delays, noise, rng):
+        self.A, self.B, self.C = A, B, C
+        self.delays = np.asarray(delays, int)
+        self.noise, self.rng = noise, rng
+        self.reset()
 
-class Arm:
-    """Joint velocities follow the command through a first-order lag (tau); m active joints."""
-
-    def __init__(self, m: int, p: int, tau: float = 0.3):
-        self.m, self.p, self.tau = m, p, tau
-        self.q = np.array([0.5, -0.6, 0.8, -0.5])
-        self.v = np.zeros(4)
+    def reset(self):
+        self.x = np.zeros(self.A.shape[0])
+        self.buf = np.zeros((int(self.delays.max()) + 1, self.B.shape[1]))
 
     def output(self):
-        xz = forward_kinematics(self.q)
-        return xz if self.p == 2 else np.concatenate([self.q, xz])
+        return self.C @ self.x + self.noise * self.rng.standard_normal(self.C.shape[0])
 
     def step(self, u):
-        cmd = np.zeros(4)
-        cmd[: self.m] = u
-        self.q = self.q + DT * self.v
-        self.v = self.v + DT / self.tau * (cmd - self.v)
+        self.buf = np.roll(self.buf, 1, axis=0)
+        self.buf[0] = u
+        ud = self.buf[self.delays, np.arange(self.B.shape[1])]
+        self.x = self.A @ self.x + self.B @ ud
 
 
-def smooth_noise(T, m, rng, amp=0.3, cutoff=0.3):
-    """Smooth persistently exciting input: white noise through a 2nd-order low-pass
-    (corner `cutoff` x Nyquist), scaled to peak `amp`. Unlike a sum of a few sines it has
-    no spectral gaps, so the Hankel matrix of any depth up to T/(m+1) has full row rank."""
-    from scipy.signal import butter, lfilter
-
-    b, a = butter(2, cutoff)
-    w = rng.standard_normal((T + 200, m))
-    u = lfilter(b, a, w, axis=0)[200:]
-    return amp * u / np.abs(u).max(axis=0)
+def random_lti(rng, m, p, order):
+    """A stable, lightly damped plant: complex pole pairs at radius 0.85-0.99."""
+    nx = order
+    A = np.zeros((nx, nx))
+    i = 0
+    while i < nx:
+        r, th = rng.uniform(0.85, 0.99), rng.uniform(0.02, 1.0)
+        if i + 1 < nx:
+            A[i : i + 2, i : i + 2] = r * np.array(
+                [[np.cos(th), -np.sin(th)], [np.sin(th), np.cos(th)]]
+            )
+            i += 2
+        else:
+            A[i, i] = r
+            i += 1
+    T = np.linalg.qr(rng.standard_normal((nx, nx)))[0]
+    A = T @ A @ T.T
+    B = rng.standard_normal((nx, m)) / np.sqrt(nx)
+    C = rng.standard_normal((p, nx))
+    # unit DC gain scale per output
+    G = C @ np.linalg.solve(np.eye(nx) - A, B)
+    C = C / max(1e-3, np.abs(G).max())
+    return A, B, C
 
 
 @dataclass
-class Size:
+class Member:
     name: str
-    m: int
-    p: int
-    t_ini: int
-    n: int
-    T: int
+    data: HankelData
+    plant: object  # .reset(), .output() -> (p,), .step(u)
+    cfg: dict
+    reference: object  # k -> (n, p)
+    desc: str = ""
+    extra: dict = field(default_factory=dict)
 
 
-SIZES = {
-    "4dof": Size("4-DOF (m=4, p=2)", 4, 2, 25, 25, 450),
-    "2dof": Size("2-DOF (m=2, p=2)", 2, 2, 20, 20, 239),
-    "p6": Size("4-DOF, p=6 (angles + x, z)", 4, 6, 25, 25, 450),
-    "4dof300": Size("4-DOF, T=300 (hr_y = 2.5)", 4, 2, 25, 25, 300),
-}
+def excitation(rng, T, m):
+    """Smooth, persistently exciting inputs inside the box (filtered noise)."""
+    from scipy.signal import butter, lfilter
+
+    b, a = butter(2, 0.4)
+    w = lfilter(b, a, rng.standard_normal((T + 100, m)), axis=0)[100:]
+    return UB * 0.9 * w / np.abs(w).max(axis=0)
 
 
-def config_for(sz: Size, **kw) -> DeePCConfig:
-    """The issue's weights: Q = 1000 I on x, z (1 on angles), R = I, lambdas, |u| <= 0.5."""
-    Q = np.full(sz.p, 1000.0) if sz.p == 2 else np.r_[np.ones(sz.p - 2), 1000.0, 1000.0]
-    args = dict(
-        t_ini=sz.t_ini,
-        n=sz.n,
-        dt=DT,
-        Q=Q,
-        R=1.0,
-        lambda_g=100.0,
-        lambda_y=1e5,
-        lambda_u=10.0,
-        lambda_a=10.0,
-        u_min=-0.5,
-        u_max=0.5,
+def lti_member(k: int, seed: int, t_ini=25, n=25) -> Member:
+    rng = np.random.default_rng(1000 * seed + k)
+    if k == 0:  # the issue-22 delayed plant
+        m, p, order, delays, noise, hr = 4, 2, 48, [9, 10, 11, 10], 1e-3, 4.5 / 2
+        w = dict(Q=1000.0, R=1.0, **M545_WEIGHTS)
+    else:
+        m, p = int(rng.integers(1, 5)), int(rng.integers(1, 7))
+        order = int(rng.integers(2, 51))
+        delays = rng.integers(0, 13, size=m)
+        noise = float(rng.choice([0.0, 1e-4, 1e-3, 1e-2]))
+        hr = float(rng.uniform(1.5, 4.0))
+        w = dict(
+            Q=10 ** rng.uniform(0, 3),
+            R=10 ** rng.uniform(-2, 1),
+            lambda_g=10 ** rng.uniform(0, 3),
+            lambda_y=10 ** rng.uniform(2, 6),
+            lambda_u=10 ** rng.uniform(-1, 2),
+            lambda_a=10 ** rng.uniform(-1, 2),
+        )
+    L = t_ini + n
+    c = min(MAX_COLUMNS, int(round(hr * p * L)))
+    T = c + L - 1
+    A, B, C = random_lti(rng, m, p, order)
+    plant = LTIPlant(A, B, C, delays, noise, rng)
+    u = excitation(rng, T, m)
+    y = np.zeros((T, p))
+    for i in range(T):
+        y[i] = plant.output()
+        plant.step(u[i])
+    data = HankelData.from_trajectories(u, y, t_ini, n, dt=DT)
+    amp = 0.5 * np.abs(y).max(axis=0)
+    phase = rng.uniform(0, 2 * np.pi, size=p)
+
+    def ref(j):
+        t = (j + np.arange(n)) * DT
+        return amp * np.sin(2 * np.pi * t[:, None] / 8.0 + phase)
+
+    plant.reset()
+    desc = (
+        f"m {m} p {p} order {order} delays {min(delays)}-{max(delays)} noise {noise:g} "
+        f"c {data.columns} hr_y {data.hr_y:.1f}"
     )
-    args.update(kw)
-    return DeePCConfig(**args)
+    cfg = dict(t_ini=t_ini, n=n, dt=DT, u_min=-UB, u_max=UB, **w)
+    return Member(f"lti{k}", data, plant, cfg, ref, desc)
 
 
-def make_data(sz: Size, seed: int, noise: float):
-    rng = np.random.default_rng(seed)
-    arm = Arm(sz.m, sz.p)
-    u = smooth_noise(sz.T, sz.m, rng)
-    y = np.zeros((sz.T, sz.p))
-    for k in range(sz.T):
-        y[k] = arm.output()
-        arm.step(u[k])
-    y += noise * rng.standard_normal(y.shape)
-    return HankelData.from_trajectories(u, y, sz.t_ini, sz.n, dt=DT), rng
+class M545Plant:
+    """The simulator's joint-velocity loop, active joints only, output the shovel x, z."""
+
+    def __init__(self, dof):
+        from deepc_ros.sim.m545 import M545Sim
+
+        self.dof = dof
+        self.sim = M545Sim(params={"dof": dof}, seed=0)
+        self.reset()
+
+    def reset(self):
+        self.meas = self.sim.reset()
+
+    def output(self):
+        return np.array(self.meas.shovel_xz, dtype=float)
+
+    def step(self, u):
+        cmd = np.zeros(4)
+        cmd[: self.dof] = u
+        self.meas = self.sim.step(cmd)
 
 
-def circle_reference(sz: Size, center, radius, period, k0):
-    """Horizon of the circle reference from step k0 (rows: x, z; angles 0 when p = 6)."""
-    k = np.arange(k0, k0 + sz.n)
-    ph = 2 * np.pi * k * DT / period
-    xz = center + radius * np.c_[np.cos(ph), np.sin(ph)]
-    return xz if sz.p == 2 else np.hstack([np.zeros((sz.n, sz.p - 2)), xz])
+def m545_member(dof: int, t_ini: int, n: int, columns: int) -> Member:
+    """Hankel data from the sample bag (the first `columns` columns of its window)."""
+    from deepc_ros.tools.build_hankel import build_artifact
+
+    joints = ("boom", "dipper", "telescope", "shovel")[:dof]
+    full = build_artifact([f"bags/m545_{dof}dof"], None, t_ini=t_ini, n=n, inputs=joints)
+    s = slice(0, min(columns, full.columns))
+    data = HankelData(
+        full.Up[:, s], full.Yp[:, s], full.Uf[:, s], full.Yf[:, s], t_ini, n, full.dt,
+        full.input_names, full.output_names, (s.stop + t_ini + n - 1,),
+    )  # fmt: skip
+    plant = M545Plant(dof)
+    center, radius = np.array([5.5, 0.5]), 0.3
+
+    def ref(j):
+        t = (j + 1 + np.arange(n)) * DT
+        ph = 2 * np.pi * t / 10.0
+        return center + radius * np.c_[np.cos(ph), np.sin(ph)]
+
+    cfg = dict(t_ini=t_ini, n=n, dt=DT, Q=1000.0, R=1.0, u_min=-UB, u_max=UB, **M545_WEIGHTS)
+    desc = f"M545 {dof}-DOF sim, bag data c {data.columns} hr_y {data.hr_y:.1f}"
+    return Member(f"m545_{dof}dof", data, plant, cfg, ref, desc)
 
 
-def closed_loop(sz: Size, data: HankelData, steps: int, rng, noise: float, **cfg_kw):
-    """Run the dense solver in closed loop; return per-step records and the instances."""
-    ctrl = DeePC(data, config_for(sz, **cfg_kw))
-    arm = Arm(sz.m, sz.p)
-    hist_u, hist_y = [], []
-    for _ in range(sz.t_ini):  # settle with small inputs to fill the past
-        u0 = 0.05 * rng.standard_normal(sz.m)
-        hist_y.append(arm.output() + noise * rng.standard_normal(sz.p))
-        hist_u.append(u0)
-        arm.step(u0)
-    center = forward_kinematics(arm.q) + np.array([-0.3, 0.0])
-    recs, inst = [], []
-    for k in range(steps):
-        u_ini, y_ini = np.array(hist_u[-sz.t_ini :]), np.array(hist_y[-sz.t_ini :])
-        r = circle_reference(sz, center, 0.3, 10.0, k)
-        sol = ctrl.solve(u_ini, y_ini, r)
-        recs.append((sol.solve_time, sol.status, sol.iterations, sol.cost, sol.info))
-        inst.append((u_ini, y_ini, r))
-        u0 = sol.u[0] if sol.ok else np.zeros(sz.m)
-        hist_y.append(arm.output() + noise * rng.standard_normal(sz.p))
-        hist_u.append(u0)
-        arm.step(u0)
-    return recs, inst, ctrl
-
-
-def replay(ctrl: DeePC, inst):
-    out = []
-    for u_ini, y_ini, r in inst:
-        sol = ctrl.solve(u_ini, y_ini, r)
-        out.append((sol.solve_time, sol.status, sol.iterations, sol.cost, sol.info))
-    return out
-
-
+# ---------------------------------------------------------------------- baselines
 class CvxpyBaseline:
-    """The same problem (DESIGN.md s. 4) in CVXPY with Parameters, solved by OSQP."""
+    """The same problem (DESIGN.md s. 4, or the quadratic one) in CVXPY with Parameters."""
 
-    def __init__(self, data: HankelData, cfg: DeePCConfig, Q, R, u_min, u_max):
+    def __init__(self, ctrl: DeePC, solver: str):
         import cvxpy as cp
 
+        data, cfg = ctrl.data, ctrl.config
         n, t, m, p = cfg.n, cfg.t_ini, data.m, data.p
-        self.cp = cp
+        quad = cfg.problem == "quadratic"
+        self.cp, self.solver = cp, solver
         self.u_ini, self.y_ini = cp.Parameter(t * m), cp.Parameter(t * p)
         self.r = cp.Parameter(n * p)
         self.u_last, self.y_last = cp.Parameter(m), cp.Parameter(p)
-        g, u, y, sig = (
-            cp.Variable(data.columns),
-            cp.Variable(n * m),
-            cp.Variable(n * p),
-            cp.Variable(t * p),
-        )
+        g, u, y = cp.Variable(data.columns), cp.Variable(n * m), cp.Variable(n * p)
+        sig = cp.Variable(t * p)
         cons = [
             data.Up @ g == self.u_ini,
             data.Yp @ g == self.y_ini + sig,
             data.Uf @ g == u,
             data.Yf @ g == y,
-            u >= np.tile(u_min, n),
-            u <= np.tile(u_max, n),
+            u >= np.tile(ctrl.u_min, n),
+            u <= np.tile(ctrl.u_max, n),
         ]
         U, Y = cp.reshape(u, (n, m), order="C"), cp.reshape(y, (n, p), order="C")
         Rf = cp.reshape(self.r, (n, p), order="C")
-        cost = cp.sum_squares((Y - Rf) @ np.linalg.cholesky(Q)) + cp.sum_squares(
-            U @ np.linalg.cholesky(R + 1e-12 * np.eye(m))
+        cost = cp.sum_squares((Y - Rf) @ np.linalg.cholesky(ctrl.Q)) + cp.sum_squares(
+            U @ np.linalg.cholesky(ctrl.R + 1e-12 * np.eye(m))
         )
         du = cp.vstack([cp.reshape(U[0] - self.u_last, (1, m), order="C"), U[1:] - U[:-1]])
         yy = cp.vstack([cp.reshape(self.y_last, (1, p), order="C"), Y])
         acc = (yy[2:] - 2 * yy[1:-1] + yy[:-2]) / cfg.dt**2
-        if cfg.rate_norm == "l2":
-            cost += cfg.lambda_u * cp.sum_squares(du) + cfg.lambda_a * cp.sum_squares(acc)
+        sq = cp.sum_squares
+        if quad:
+            cost += cfg.lambda_u * sq(du) + cfg.lambda_a * sq(acc)
+            cost += cfg.lambda_g * sq(g) + cfg.lambda_y * sq(sig)
         else:
             cost += cfg.lambda_u * cp.sum(cp.max(cp.abs(du), axis=1))
             cost += cfg.lambda_a * cp.sum(cp.max(cp.abs(acc), axis=1))
-        sq = cp.sum_squares
-        cost += cfg.lambda_g * (sq(g) if cfg.g_norm == "l2" else cp.norm1(g))
-        cost += cfg.lambda_y * (sq(sig) if cfg.sigma_norm == "l2" else cp.norm1(sig))
+            cost += cfg.lambda_g * cp.norm1(g) + cfg.lambda_y * cp.norm1(sig)
         self.prob = cp.Problem(cp.Minimize(cost), cons)
-        self.g, self.u, self.y, self.sig = g, u, y, sig
+        self.g = g
 
     def solve(self, u_ini, y_ini, r):
         self.u_ini.value, self.y_ini.value = u_ini.reshape(-1), y_ini.reshape(-1)
         self.r.value, self.u_last.value, self.y_last.value = r.reshape(-1), u_ini[-1], y_ini[-1]
         t0 = time.perf_counter()
         try:
-            self.prob.solve(solver=self.cp.OSQP, warm_start=True)
+            self.prob.solve(solver=getattr(self.cp, self.solver), warm_start=True)
             status = self.prob.status
         except self.cp.error.SolverError:
             status = "failed"
         return time.perf_counter() - t0, status, self.g.value
 
 
-def clarabel_reference(data, cfg, ctrl, u_ini, y_ini, r):
-    """High-accuracy optimum of the same instance (independent CVXPY + Clarabel)."""
-    import cvxpy as cp
-
-    sys.path.insert(0, "test")
-    from deepc_reference import solve_reference
-
-    try:
-        return solve_reference(data, cfg, ctrl.Q, ctrl.R, u_ini, y_ini, r, ctrl.u_min, ctrl.u_max)[
-            0
-        ]
-    except (AssertionError, cp.error.SolverError):
-        return math.nan
+def cost_at(ctrl, inst, g):
+    """The problem's cost at a baseline's g (u, y, sigma from the data equations)."""
+    if g is None:
+        return math.inf
+    u_ini, y_ini, r = inst
+    d = ctrl.data
+    u = np.clip(d.Uf @ g, np.tile(ctrl.u_min, ctrl.config.n), np.tile(ctrl.u_max, ctrl.config.n))
+    return ctrl.cost_of(u_ini, y_ini, r, g, u, d.Yf @ g, d.Yp @ g - y_ini.reshape(-1))
 
 
-def stats(times):
+# ---------------------------------------------------------------------- runs
+def closed_loop(member: Member, cfg: DeePCConfig, steps: int):
+    """Drive the member's plant with DeePC; (records, instances, controller)."""
+    ctrl = DeePC(member.data, cfg)
+    plant = member.plant
+    plant.reset()
+    t, m = cfg.t_ini, member.data.m
+    hu, hy = [], []
+    for _ in range(t):
+        hy.append(plant.output())
+        hu.append(np.zeros(m))
+        plant.step(np.zeros(m))
+    recs, inst = [], []
+    for k in range(steps):
+        call = (np.array(hu[-t:]), np.array(hy[-t:]), member.reference(k))
+        sol = ctrl.solve(*call)
+        recs.append(sol)
+        inst.append(call)
+        u0 = sol.u[0] if sol.ok else np.zeros(m)
+        hy.append(plant.output())
+        hu.append(u0)
+        plant.step(u0)
+    return recs, inst, ctrl
+
+
+def pct(times, q):
     t = np.asarray(times) * 1e3
-    if t.size == 0:  # a baseline that was not run (--baseline-steps 0)
-        return math.nan, math.nan, math.nan
-    return float(np.median(t)), float(np.percentile(t, 99)), float(t.max())
+    return float(np.percentile(t, q)) if t.size else math.nan
 
 
-def status_counts(recs):
+def counts(statuses):
     out = {}
-    for r in recs:
-        out[r[1]] = out.get(r[1], 0) + 1
-    return ", ".join(f"{k} {v}" for k, v in sorted(out.items()))
+    for s in statuses:
+        out[s] = out.get(s, 0) + 1
+    return " ".join(f"{k} {v}" for k, v in sorted(out.items()))
 
 
-def run_size(key, args, quadratic=False):
-    sz = SIZES[key]
-    data, rng = make_data(sz, args.seed, args.noise)
-    variant = dict(QUADRATIC) if quadratic else {}
-    print(
-        f"\n## {sz.name}: T_ini = N = {sz.t_ini}, T = {sz.T}, c = {data.columns} columns, "
-        f"hr_y = {data.hr_y:.2f}, noise {args.noise}"
-        + (
-            " -- ALL-QUADRATIC VARIANT (sigma, g, rates squared: a changed problem)"
-            if quadratic
-            else " -- problem (6.3)"
-        )
-    )
-    dense_runs = []
-    for _ in range(args.repeat):
-        recs, inst, ctrl = closed_loop(
-            sz,
-            data,
-            args.steps,
-            np.random.default_rng(args.seed + 1),
-            args.noise,
-            time_limit=args.time_limit,
-            **variant,
-        )
-        dense_runs.append(recs)
-    recs = dense_runs[0]
-    med = np.median(
-        [[stats([r[0] for r in rr])[i] for i in range(3)] for rr in dense_runs], axis=0
-    )
-    iters = np.array([r[2] for r in recs])
-    faces = np.array([r[4].get("face_solves", 0) for r in recs])
-    # straightforward OSQP and CVXPY + OSQP on the same instances
+def run_member(member: Member, args) -> dict:
+    kw = dict(member.cfg, problem=args.problem, solver=args.solver)
+    kw.update(blas_threads=args.blas_threads, time_limit=args.time_limit)
+    if args.solver == "osqp":
+        kw.update(eps_abs=args.osqp_eps, eps_rel=args.osqp_eps, refine_eps=args.refine_eps)
+    cfg = DeePCConfig(**kw)
+    recs, inst, ctrl = closed_loop(member, cfg, args.steps)
+    times = [s.solve_time for s in recs[args.warmup :]]
     nb = min(args.baseline_steps, len(inst))
-    osqp_ctrl = DeePC(
-        data,
-        config_for(sz, solver="osqp", eps_abs=1e-5, eps_rel=1e-5, max_iter=4000, **variant),
-    )
-    osqp_recs = replay(osqp_ctrl, inst[:nb])
-    # what the pipeline runs inside the 45 ms deadline, on every instance (warm-started chain)
-    pipe_ctrl = DeePC(
-        data, config_for(sz, **SOLVER_SETTINGS, time_limit=PIPELINE_DEADLINE, **variant)
-    )
-    pipe_recs = replay(pipe_ctrl, inst)
-    cfg = ctrl.config
-    base = CvxpyBaseline(data, cfg, ctrl.Q, ctrl.R, ctrl.u_min, ctrl.u_max)
-    base_recs = []
-    for u_ini, y_ini, r in inst[:nb]:
-        dt_, st, g = base.solve(u_ini, y_ini, r)
-        cost = math.inf
-        if g is not None:
-            cost = ctrl.cost_of(
-                u_ini,
-                y_ini,
-                r,
-                g,
-                np.clip(data.Uf @ g, -0.5, 0.5),
-                data.Yf @ g,
-                data.Yp @ g - y_ini.reshape(-1),
-            )
-        base_recs.append((dt_, st, 0, cost, {}))
-    # cost gaps against Clarabel on every ref_every-th instance
-    idx = list(range(0, len(inst), args.ref_every))
-    ref = {}
-    for i in idx:
-        ref[i] = clarabel_reference(data, cfg, ctrl, *inst[i])
-
-    def gaps(rr):
-        """'median / max' relative cost gap on the instances with a Clarabel reference."""
-        out = [
-            (rr[i][3] - ref[i]) / max(1.0, abs(ref[i]))
-            for i in idx
-            if i < len(rr) and math.isfinite(ref[i])
-        ]
-        return f"{np.median(out):.1e} / {np.max(out):.1e}" if out else "no reference"
-
-    print(
-        "| solver | steps | median ms | p99 ms | max ms | iterations (median/max) | statuses "
-        "| cost gap vs Clarabel (median / max) |"
-    )
-    print("|---|---|---|---|---|---|---|---|")
-    gd = gaps(recs)
-    print(
-        f"| dense (ours) | {len(recs)} | {med[0]:.2f} | {med[1]:.2f} | {med[2]:.2f} | "
-        f"IPM {int(np.median(iters - faces))}/{int((iters - faces).max())}, "
-        f"faces {int(np.median(faces))}/{int(faces.max())} | {status_counts(recs)} | "
-        f"{gd} |"
-    )
-    for name, rr in (
-        ("OSQP 1e-4 refined to 1e-5 in 45 ms (pipeline)", pipe_recs),
-        ("OSQP straightforward (eps 1e-5)", osqp_recs),
-        ("CVXPY + OSQP (Parameters)", base_recs),
-    ):
-        s = stats([r[0] for r in rr])
-        it = np.array([r[2] for r in rr])
-        g_ = gaps(rr)
-        print(
-            f"| {name} | {len(rr)} | {s[0]:.2f} | {s[1]:.2f} | {s[2]:.2f} | "
-            f"{int(np.median(it))}/{int(it.max())} | {status_counts(rr)} | "
-            f"{g_} |"
+    base = {}
+    for solver in ("OSQP", "CLARABEL") if nb else ():
+        b = CvxpyBaseline(ctrl, solver)
+        rr = [b.solve(*x) for x in inst[:nb]]
+        base[solver] = dict(
+            t=[x[0] for x in rr],
+            st=[x[1] for x in rr],
+            cost=[cost_at(ctrl, inst[i], rr[i][2]) for i in range(nb)],
         )
-    speed = stats([r[0] for r in base_recs])[0] / stats([r[0] for r in recs[:nb]])[0]
-    certified = sum(1 for r in recs if math.isfinite(r[4].get("gap", math.inf)))
-    quad = sum(1 for r in recs if r[4].get("quadratic") == "solved")
-    n_ref = sum(math.isfinite(v) for v in ref.values())
-    print(
-        f"\ncertified by the active-set polish: {certified}/{len(recs)} steps"
-        + (f" (by qp_quadratic: {quad})" if quadratic else "")
-        + "; speed-up vs "
-        f"CVXPY+OSQP on the same {nb} instances: {speed:.0f}x (medians); Clarabel "
-        f"references: {n_ref}/{len(idx)}; pipeline OSQP: one refactorization "
-        f"{pipe_ctrl.refactor_time * 1e3:.1f} ms, adaptive rho "
-        f"{'on' if pipe_ctrl.adaptive_rho else 'off (above RHO_UPDATE_SHARE of the deadline)'}"
+    # the best certified cost of each replayed instance: gaps are relative to it
+    best = [min([recs[i].cost] + [base[s]["cost"][i] for s in base]) for i in range(nb)]
+
+    def gap(costs):
+        g = [(c - b) / max(1.0, abs(b)) for c, b in zip(costs, best, strict=False)]
+        return max(g) if g else math.nan
+
+    row = dict(
+        name=member.name,
+        desc=member.desc,
+        med=pct(times, 50),
+        p99=pct(times, 99),
+        max=pct(times, 100),
+        statuses=counts(s.status for s in recs),
+        gap=gap([s.cost for s in recs[:nb]]),
+        iters=int(np.median([s.iterations for s in recs])),
+        faces=int(max(s.info.get("face_solves", 0) for s in recs)),
+        routes=counts(s.info.get("route", "-") for s in recs),
     )
-    return dict(size=key, median=med[0], p99=med[1], speedup=speed)
+    for s, b in base.items():
+        row[f"{s}_med"] = pct(b["t"], 50)
+        row[f"{s}_max"] = pct(b["t"], 100)
+        row[f"{s}_st"] = counts(b["st"])
+        row[f"{s}_gap"] = gap(b["cost"])
+    # same-instance ratios: the baseline's median over ours on the replayed instances
+    ours = [s.solve_time for s in recs[:nb]]
+    if nb:
+        row["x_osqp"] = np.median(base["OSQP"]["t"]) / np.median(ours)
+        row["worst_x_osqp"] = (
+            min(base["OSQP"]["t"][i] / recs[i].solve_time for i in range(args.warmup, nb))
+            if nb > args.warmup
+            else math.nan
+        )
+    return row
 
 
-PROBLEMS = {"thesis": (False,), "quadratic": (True,), "both": (False, True)}
+def members(spec: str, seed: int):
+    out = []
+    for part in spec.split(","):
+        part = part.strip()
+        if part.startswith("lti:"):
+            out += [lti_member(k, seed) for k in range(int(part[4:]))]
+        elif part.isdigit():
+            out.append(lti_member(int(part), seed))
+        elif part == "m545_2dof":
+            out.append(m545_member(2, 10, 20, 150))
+        elif part == "m545_4dof":
+            out.append(m545_member(4, 25, 25, 400))
+        elif part:
+            raise SystemExit(f"bench_solver: unknown member {part!r}")
+    return out
 
 
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--steps", type=int, default=200, help="closed-loop steps per size")
-    ap.add_argument("--sizes", default="4dof,2dof,p6")
-    ap.add_argument(
-        "--baseline-steps",
-        type=int,
-        default=30,
-        help="instances replayed by the OSQP and CVXPY baselines",
-    )
-    ap.add_argument("--ref-every", type=int, default=10, help="Clarabel reference every K steps")
-    ap.add_argument("--time-limit", type=float, default=None, help="DeePCConfig.time_limit [s]")
-    ap.add_argument("--repeat", type=int, default=1, help="closed-loop repetitions (medians)")
-    ap.add_argument("--noise", type=float, default=1e-3, help="output noise std in the data")
+    ap.add_argument("--members", default="lti:8,m545_2dof,m545_4dof")
+    ap.add_argument("--steps", type=int, default=40, help="closed-loop steps per member")
+    ap.add_argument("--warmup", type=int, default=1, help="first steps left out of the times")
+    ap.add_argument("--baseline-steps", type=int, default=10)
+    ap.add_argument("--problem", choices=("thesis", "quadratic"), default="thesis")
+    ap.add_argument("--solver", default="auto")
+    ap.add_argument("--blas-threads", type=int, default=1)
+    ap.add_argument("--osqp-eps", type=float, default=1e-6)
+    ap.add_argument("--refine-eps", type=float, default=0.0)
+    ap.add_argument("--time-limit", type=float, default=None)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument(
-        "--problem",
-        choices=sorted(PROBLEMS),
-        default="both",
-        help="(6.3) itself, the all-quadratic variant (a changed problem), or both",
-    )
     args = ap.parse_args(argv)
-    # CVXPY reports every inaccurate OSQP/Clarabel solve; the tables count them instead
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
-    keys = [k.strip() for k in args.sizes.split(",") if k.strip()]
-    bad = [k for k in keys if k not in SIZES]
-    if bad:
+    print(
+        f"problem {args.problem}, solver {args.solver}, blas_threads {args.blas_threads}, "
+        f"steps {args.steps} (first {args.warmup} not timed), baselines on {args.baseline_steps}"
+    )
+    print(
+        "| member | instance | ours median / p99 / max ms | statuses | routes | IPM it (med) "
+        "| faces (max) | gap ours | CVXPY+OSQP med / max ms | its statuses | gap | "
+        "CVXPY+Clarabel med ms | gap | x OSQP (median, worst step) |"
+    )
+    print("|" + "---|" * 14)
+    rows = []
+    for mem in members(args.members, args.seed):
+        row = run_member(mem, args)
+        rows.append(row)
         print(
-            f"bench_solver: unknown size {bad[0]!r} (choose from {', '.join(SIZES)})",
-            file=sys.stderr,
+            f"| {row['name']} | {row['desc']} | {row['med']:.1f} / {row['p99']:.1f} / "
+            f"{row['max']:.1f} | {row['statuses']} | {row['routes']} | {row['iters']} | "
+            f"{row['faces']} | {row['gap']:.1e} | "
+            f"{row.get('OSQP_med', math.nan):.1f} / {row.get('OSQP_max', math.nan):.1f} | "
+            f"{row.get('OSQP_st', '-')} | {row.get('OSQP_gap', math.nan):.1e} | "
+            f"{row.get('CLARABEL_med', math.nan):.1f} | {row.get('CLARABEL_gap', math.nan):.1e} "
+            f"| {row.get('x_osqp', math.nan):.2f}, {row.get('worst_x_osqp', math.nan):.2f} |",
+            flush=True,
         )
-        return 2
-    for k in keys:
-        for quadratic in PROBLEMS[args.problem]:
-            run_size(k, args, quadratic=quadratic)
+    if rows:
+        worst = max(rows, key=lambda r: r["p99"])
+        xs = [r["x_osqp"] for r in rows if "x_osqp" in r]
+        print(
+            f"\nmedian of member medians {np.median([r['med'] for r in rows]):.1f} ms; worst p99 "
+            f"{worst['p99']:.1f} ms ({worst['name']}); speed-up vs CVXPY+OSQP: median "
+            f"{np.median(xs) if xs else math.nan:.2f}x, lowest member "
+            f"{min(xs) if xs else math.nan:.2f}x, lowest single step "
+            f"{min(r.get('worst_x_osqp', math.nan) for r in rows):.2f}x"
+        )
     return 0
 
 
