@@ -253,12 +253,22 @@ class CvxpyBaseline:
 
 
 def cost_at(ctrl, inst, g):
-    """The problem's cost at a baseline's g (u, y, sigma from the data equations)."""
+    """The problem's cost at a baseline's g made exactly feasible (test/deepc_reference:
+    least-norm correction onto the equality rows and the bounds it touches), so an
+    infeasible point cannot look better than the optimum; inf if it stays infeasible."""
+    import os
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "test"))
+    from deepc_reference import _feasible
+
     if g is None:
         return math.inf
     u_ini, y_ini, r = inst
-    d = ctrl.data
-    u = np.clip(d.Uf @ g, np.tile(ctrl.u_min, ctrl.config.n), np.tile(ctrl.u_max, ctrl.config.n))
+    d, n = ctrl.data, ctrl.config.n
+    g = _feasible(ctrl, np.asarray(g, dtype=float), u_ini, y_ini, False)
+    u = d.Uf @ g
+    if np.any(u > np.tile(ctrl.u_max, n) + 1e-9) or np.any(u < np.tile(ctrl.u_min, n) - 1e-9):
+        return math.inf
     return ctrl.cost_of(u_ini, y_ini, r, g, u, d.Yf @ g, d.Yp @ g - y_ini.reshape(-1))
 
 
