@@ -154,12 +154,12 @@ def test_osqp_refinement_continues_a_loose_solve_to_the_tight_tolerance():
     loose = DeePC(data, _config(**kw)).solve(u_ini, y_ini, r)
     ctrl = DeePC(data, _config(**kw, refine_eps=1e-6))
     refined = ctrl.solve(u_ini, y_ini, r)
-    assert refined.ok  # the loose point's certificate may be worse than INACCURATE_TOL
-    assert loose.info["osqp_status"] == "solved"  # (OSQP met its loose eps)
+    assert refined.ok and loose.status == "solved_inaccurate"  # OSQP met its loose eps
+    assert max(loose.info["certificate"].values()) > max(refined.info["certificate"].values())
     assert refined.info["refine"] == "solved" and refined.info["refined"]
     assert refined.iterations > loose.iterations
     gap = lambda s: abs(s.cost - exact.cost) / exact.cost  # noqa: E731
-    assert gap(refined) < 1e-3 and gap(refined) < gap(loose) / 10, (gap(refined), gap(loose))
+    assert gap(refined) < 1e-3 < gap(loose), (gap(refined), gap(loose))
     assert ctrl.backend.settings.eps_abs == ctrl.backend.settings.eps_rel == 1e-2
 
 

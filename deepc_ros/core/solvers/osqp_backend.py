@@ -5,7 +5,9 @@ s_k >= ||du_k||_inf, e_k >= ||a_k||_inf (a-rows scaled by dt^2); the quadratic p
 its squares into P instead. Built once; a call updates q, l, u and warm-starts from the
 previous solution shifted by one step. ``refine_eps`` is an anytime second stage to a tight
 tolerance in the time left. OSQP's own 'solved' only says its (absolute + relative) eps was
-met: the point is then certified here (``certificate``) and graded by CERT_TOL.
+met: the point is then certified here (``certificate``) and called 'solved' only within
+CERT_TOL, else 'solved_inaccurate' (also above INACCURATE_TOL: the certificate says how far;
+the pipeline's loose eps would otherwise lose every point).
 
 max_iter counts ADMM iterations of a call (both stages together).
 """
@@ -345,7 +347,9 @@ class OSQPBackend(Backend):
             cert = self.certificate(x, yd, q, l, u, const)
             info["certificate"] = cert
             info["gap"] = cert["bound"]
-            status = grade(cert)
+            # a point that met OSQP's own eps stays usable: never 'solved' unless certified,
+            # 'solved_inaccurate' even when its certificate is above INACCURATE_TOL
+            status = "solved" if grade(cert) == "solved" else "solved_inaccurate"
         g = x[self._sl["g"]].copy()
         uu = x[self._sl["u"]].reshape(cfg.n, self.prob.m)
         yy = x[self._sl["y"]].reshape(cfg.n, p)
