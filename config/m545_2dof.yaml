@@ -35,7 +35,7 @@
     solver: "auto"
     time_limit: 0.045
     blas_threads: 1
-    max_iter: 200000
+    max_iter: 0
     eps_abs: 0.0001
     eps_rel: 0.0001
     refine_eps: 0.0

@@ -89,8 +89,8 @@ PARAMETERS: tuple[Spec, ...] = (
        choices=("auto", "dense", "osqp", "quadratic")),
     _S("blas_threads", "int", "BLAS threads of the solver (the library sets them itself)",
        low=1, high=64, advanced=True),
-    _S("max_iter", "int", "iteration cap per solve (deterministic work budget)", low=1,
-       high=10**7, advanced=True),
+    _S("max_iter", "int", "iteration cap per solve (deterministic work budget); 0 = the "
+       "back-end's own", low=0, high=10**7, advanced=True),
     _S("eps_abs", "double", "OSQP absolute tolerance", low=0.0, high=1.0, advanced=True),
     _S("eps_rel", "double", "OSQP relative tolerance", low=0.0, high=1.0, advanced=True),
     _S("refine_eps", "double", "OSQP second-stage tolerance in the time left (0 = off)",
