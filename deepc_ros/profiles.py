@@ -17,6 +17,8 @@ Profiles (config/):
 from __future__ import annotations
 
 import functools
+import json
+import math
 import os
 from pathlib import Path
 
@@ -110,6 +112,39 @@ def parse_assignments(assignments, node: str = NODE_NAME) -> dict:
     if not args:
         return {}
     return dict(_rcl_values(tuple(args), node, "/", " ".join(assignments)))
+
+
+def yaml_value(v) -> str:
+    """A parameter value as rcl's parser reads it back with the same type (strings quoted,
+    doubles with a decimal point or exponent, infinities as .inf)."""
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        if math.isnan(v):
+            return ".nan"
+        if math.isinf(v):
+            return ".inf" if v > 0 else "-.inf"
+        text = repr(v)
+        return text if any(c in text for c in ".e") else text + ".0"
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(yaml_value(x) for x in v) + "]"
+    if hasattr(v, "tolist"):  # numpy scalars and arrays
+        return yaml_value(v.tolist())
+    raise TypeError(f"cannot write {v!r} as a parameter value")
+
+
+def write_profile(path: str | os.PathLike, values: dict, header: str = "") -> Path:
+    """Write `values` as a deepc_controller params file (`/**/deepc_controller:` keys)."""
+    lines = [f"# {line}" for line in header.splitlines()]
+    lines += [f"/**/{NODE_NAME}:", "  ros__parameters:"]
+    lines += [f"    {k}: {yaml_value(v)}" for k, v in values.items()]
+    path = Path(path)
+    path.write_text("\n".join(lines) + "\n")
+    return path
 
 
 def default_values() -> dict:

@@ -49,11 +49,16 @@ def build_settings(sc: Scenario, values: dict) -> dict:
         "auto_windows": AUTO_WINDOWS,
         "smooth_outputs_hz": NOISY_SMOOTH_OUTPUTS_HZ if sc.noise > 0 else None,
     }
-    for key in ("t_ini", "n"):
-        if int(values.get(key) or 0):
-            out[key] = int(values[key])
+    default = builder_horizons()
+    for key, d in zip(("t_ini", "n"), default, strict=True):
+        out[key] = int(values.get(key) or 0) or d
     out.update(sc.build)
     return out
+
+
+def builder_horizons() -> tuple[int, int]:
+    """(T_ini, N) the artifact builder uses by default."""
+    return 10, 20  # TEMPORARY until core.artifact lands: BuildConfig's defaults
 
 
 def build(sc: Scenario, series_list, sources, values: dict, out=None) -> HankelData:
@@ -126,8 +131,6 @@ def _build_series(series_list, sources, *, auto_windows, smooth_outputs_hz, **co
     from deepc_ros.tools.pipeline import held_out_error
 
     common["smooth_outputs_hz"] = smooth_outputs_hz
-    common.setdefault("t_ini", 10)
-    common.setdefault("n", 20)
     held_out = series_list
     if smooth_outputs_hz is not None:
         need = roles_needed(common["inputs"], common["outputs"])

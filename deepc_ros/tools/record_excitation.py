@@ -11,13 +11,11 @@ bags (see bags/README.md):
 from __future__ import annotations
 
 import argparse
-import math
 import os
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import rclpy
 from geometry_msgs.msg import PointStamped
 from rclpy.context import Context
@@ -27,11 +25,11 @@ from sensor_msgs.msg import Imu, JointState
 
 from deepc_ros.bagio import BagError
 from deepc_ros.core.channels import ACTIVE_JOINTS
+from deepc_ros.experiment.collect import cover_excitation
 from deepc_ros.nodes.common import command_type, destroy_all
 from deepc_ros.nodes.data_collector import DataCollector
 from deepc_ros.nodes.excitation import ExcitationNode
 from deepc_ros.nodes.m545_sim import M545SimNode
-from deepc_ros.sim.m545 import JOINT_LIMITS, M545Params, inverse_kinematics_2dof
 
 
 def _params(values: dict) -> list[Parameter]:
@@ -43,42 +41,15 @@ def _type_name(cls) -> str:
     return f"{module[0]}/{module[1]}/{cls.__name__}"
 
 
-def cover_excitation(center, radius, dof: int = 2, margin: float = 0.2, n: int = 8) -> dict:
-    """Excitation parameters whose slowly moving target circles around a shovel-space circle.
-
-    Waypoints alternate 1.2 and 0.75 times `radius` around `center` (inverse kinematics with
-    the simulator's default frozen telescope and shovel), so the data cover a ring about the
-    circle -- the thesis's operational coverage and trajectory recognition guidelines. In 4-DOF
-    the telescope and shovel targets alternate around their nominal values. The box holds the
-    waypoints inside its guard band.
-    """
-    defaults = M545Params()
-    rows = []
-    for k in range(n):
-        th = 2 * math.pi * k / n
-        f = 1.2 if k % 2 == 0 else 0.75
-        x, z = center[0] + f * radius * math.cos(th), center[1] + f * radius * math.sin(th)
-        q = inverse_kinematics_2dof(x, z, defaults.telescope_stroke, defaults.shovel_angle, 0.05)
-        if q is None:
-            raise ValueError(f"point ({x:.2f}, {z:.2f}) m of the cover circle is out of reach")
-        row = list(q)
-        if dof == 4:
-            row += [
-                defaults.telescope_stroke + 0.3 * (1 if k % 3 == 0 else -1 if k % 3 == 1 else 0),
-                defaults.shovel_angle + 0.35 * (1 if k % 4 < 2 else -1),
-            ]
-        rows.append(row)
-    wp = np.array(rows)
-    lo, hi = wp.min(axis=0), wp.max(axis=0)
-    pad = (hi - lo) * margin / (1 - 2 * margin) + 0.03
-    limits = np.array(JOINT_LIMITS[: wp.shape[1]])
-    return {
-        "waypoints": [float(v) for v in wp.reshape(-1)],
-        "box_lower": [float(v) for v in np.maximum(lo - pad, limits[:, 0])],
-        "box_upper": [float(v) for v in np.minimum(hi + pad, limits[:, 1])],
-        "margin": margin,
-        "offset_segment": [4.0, 9.0],
-    }
+def _node_parameters(config: dict) -> dict:
+    """ExcitationConfig fields (cover_excitation) as excitation node parameters."""
+    out = dict(config)
+    if "waypoints" in out:
+        out["waypoints"] = [float(v) for row in out["waypoints"] for v in row]
+    for key in ("box_lower", "box_upper", "offset_segment"):
+        if key in out:
+            out[key] = [float(v) for v in out[key]]
+    return out
 
 
 def record_excitation(
@@ -111,7 +82,9 @@ def record_excitation(
     wall_timeout = wall_timeout if wall_timeout is not None else 120.0 + 10.0 * duration
     # before anything is recorded: a ring out of reach is a ValueError callers retry on with
     # a smaller ring (pipeline.collect), which must not find a half-written bag at out_dir
-    covering = cover_excitation(cover[0], cover[1], dof) if cover is not None else {}
+    covering = (
+        _node_parameters(cover_excitation(cover[0], cover[1], dof)) if cover is not None else {}
+    )
     ctx = Context()
     rclpy.init(context=ctx, args=[])
     nodes = []
