@@ -155,7 +155,7 @@ def summary(records, dof) -> dict:
     v = [verdict(r, dof) for r in records]
     n = len(v)
     out = {"scenarios": n, "pass": v.count("pass"), "diverged": v.count("diverged"),
-           "errors": v.count("error"), "pass_rate": v.count("pass") / n if n else math.nan}  # fmt: skip
+           "errors": v.count("error"), "pass_rate": v.count("pass") / n if n else math.nan}
     ok = [r for r in records if "runs" in r]
     if ok:
         out["c_prec_mean"] = float(np.mean([r["runs"]["DeePC"]["c_prec"] for r in ok]))
@@ -204,6 +204,8 @@ def main(argv=None) -> int:
     p.add_argument("--noise", type=float, default=0.0)
     p.add_argument("--profile", default=None, help="controller profile (default per DOF)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE")
+    p.add_argument("--windows", default=None, metavar="K[,K...]",
+                   help="candidate Hankel window counts of the build (default: the chain's)")
     p.add_argument("--compare", action="store_true", help="also run ARX-MPC and PID")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--out", default=None, help="directory for suite.json/.md/.png")
@@ -218,6 +220,9 @@ def main(argv=None) -> int:
         sc = draw(args.stream, i, args.dof, args.noise)
         values = controller_values(profile, **sc.controller_overrides(), **overrides)
         sc = replace(sc, profile=profile)
+        if args.windows:
+            wins = tuple(int(k) for k in args.windows.split(","))
+            sc = replace(sc, build={**sc.build, "auto_windows": wins})
         jobs.append({"index": i, "scenario": asdict(sc), "values": values,
                      "compare": args.compare})  # fmt: skip
     t0 = time.perf_counter()
@@ -230,9 +235,9 @@ def main(argv=None) -> int:
              + (f", noise {args.noise:g}" if args.noise else ""))  # fmt: skip
     print(title)
     print(table(records, args.dof))
+    mean = s.get("c_prec_mean", math.nan)
     print(f"\npass {s['pass']}/{s['scenarios']} ({100 * s['pass_rate']:.0f} %), diverged "
-          f"{s['diverged']}, errors {s['errors']}, mean c_prec {s.get('c_prec_mean', math.nan):.4f}"
-          f" m" + (f", ahead of both baselines {100 * s['ahead_of_baselines']:.0f} %"
+          f"{s['diverged']}, errors {s['errors']}, mean c_prec {mean:.4f} m" + (f", ahead of both baselines {100 * s['ahead_of_baselines']:.0f} %"
                    if "ahead_of_baselines" in s else "")
           + f"; wall {wall:.0f} s with {args.jobs} jobs")  # fmt: skip
     if args.out:
