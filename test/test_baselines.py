@@ -7,12 +7,8 @@ import pytest
 
 from deepc_ros.core.baselines import ARXMPC, ARXModel, JointPID, arx_mpc_factory, trajectories
 from deepc_ros.core.hankel import HankelData
-from deepc_ros.sim.m545 import (
-    M545Sim,
-    forward_kinematics,
-    inverse_kinematics_2dof,
-    nominal_pose,
-)
+from deepc_ros.core.kinematics import forward_kinematics, inverse_kinematics_2dof, nominal_pose
+from deepc_ros.sim.m545 import M545Sim
 
 A1 = np.array([[1.2, 0.1], [0.0, 0.9]])
 A2 = np.array([[-0.3, 0.0], [0.05, 0.0]])

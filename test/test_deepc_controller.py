@@ -46,10 +46,11 @@ from deepc_ros.core.control_loop import (
     check_artifact,
 )
 from deepc_ros.core.hankel import HankelData
+from deepc_ros.core.kinematics import inverse_kinematics_2dof
 from deepc_ros.nodes.common import stamp_from_seconds
 from deepc_ros.nodes.deepc_controller import DeePCController
 from deepc_ros.nodes.m545_sim import M545SimNode
-from deepc_ros.sim.m545 import M545Sim, inverse_kinematics_2dof
+from deepc_ros.sim.m545 import M545Sim
 from deepc_ros.tools.tune import load_params_file
 
 DT, T_INI, N, T_DATA = 0.05, 20, 20, 250

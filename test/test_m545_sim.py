@@ -5,17 +5,16 @@ import math
 import numpy as np
 import pytest
 
-from deepc_ros.sim.m545 import (
+from deepc_ros.core.kinematics import (
     JOINT_LIMITS,
     NOMINAL_SHOVEL_XZ,
     RECOMMENDED_CIRCLE,
-    M545Params,
-    M545Sim,
     forward_kinematics,
     inverse_kinematics_2dof,
     nominal_pose,
     reachable_2dof,
 )
+from deepc_ros.sim.m545 import M545Params, M545Sim
 
 DT = 0.05
 

@@ -31,6 +31,7 @@ import osqp
 import scipy.sparse as sp
 
 from deepc_ros.core.hankel import HankelData
+from deepc_ros.core.kinematics import inverse_kinematics_2dof
 from deepc_ros.core.mpc import prediction_matrices
 
 
@@ -319,8 +320,6 @@ def arx_mpc_factory(na: int = 2, nb: int = 10):
 
 def pid_factory(telescope_stroke: float, shovel_angle: float, **gains):
     """Build JointPID with the M545's 2-DOF inverse kinematics at the frozen joints."""
-    from deepc_ros.sim.m545 import inverse_kinematics_2dof
-
     def ik(x, z):
         return inverse_kinematics_2dof(x, z, telescope_stroke, shovel_angle)
 

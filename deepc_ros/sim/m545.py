@@ -5,26 +5,11 @@ fixed to the chassis body: origin at the chassis reference point (the pitch axis
 the ground), x forward, z up. Everything this module reports about the arm is in the cabin frame,
 as on the machine, where the shovel point comes from the joint encoders by forward kinematics.
 
-Joints (order of every array, `JOINT_NAMES`): boom, dipper, telescope, shovel.
-
-* boom ``q1`` [rad]: angle of the boom line (boom pivot -> dipper pivot) above the cabin x axis.
-* dipper ``q2`` [rad]: dipper line at absolute angle ``q1 + q2 - pi/2``; ``q2 = 0`` is the dipper
-  at right angles below the boom, positive opens (extends) the arm.
-* telescope ``s`` [m]: prismatic stroke along the dipper line, 0 (retracted) ... 1.77.
-* shovel ``q4`` [rad]: shovel line (shovel joint -> contact point) relative to the dipper line;
-  0 is straight along the dipper. Like boom and dipper, positive turns counter-clockwise in the
-  side view (x to the right, z up).
-
-Geometry (DESIGN.md section 7): boom 2.85 m; dipper pivot -> telescope 1.5 m; telescope stroke
-0-1.77 m; telescope -> shovel joint 0.53 m; shovel joint -> contact point 0.9 m; boom pivot at
-(0.8, 1.2) m in the cabin frame. The shovel reaches up to 8.1 m ahead of the cabin origin
-(about 10 m from the rear legs). Masses: chassis 9.3 t, boom 1.2 t, dipper 0.7 t, telescope and
-shovel 0.4 t each, plus `load_mass` in the shovel.
-
-Nominal pose and workspace (2-DOF defaults: telescope 0.8 m, shovel 0 rad): `nominal_pose()` puts
-the shovel at (5.5, 0.5) m. A circle of radius 0.8 m about (5.5, 0.5) m stays more than 0.1 rad
-inside every joint range (also with the shovel frozen at -45 deg), so it is the recommended
-reference; `reachable_2dof` says whether other points are.
+Joints, geometry and kinematics (forward and 2-DOF inverse kinematics, the nominal pose and
+the recommended circle) live in `deepc_ros.core.kinematics`, which the rest of the package
+uses without the physics. Link masses: chassis 9.3 t, boom 1.2 t, dipper 0.7 t, telescope and
+shovel 0.4 t each, plus `load_mass` in the shovel. The shovel reaches up to 8.1 m ahead of the
+cabin origin (about 10 m from the rear legs).
 
 Hydraulics per joint, in this order (each period of ``dt`` = 0.05 s, physics in ``substeps``):
 the command is saturated to the velocity limit, delayed by a dead time (positive and negative
@@ -56,22 +41,20 @@ from dataclasses import dataclass, field
 import numpy as np
 import pymunk
 
-from deepc_ros.core.channels import JOINT_LIMITS as _JOINT_LIMITS
-from deepc_ros.core.channels import JOINT_NAMES
-
-# --- geometry (m, rad), cabin frame -----------------------------------------------------------
-BOOM_PIVOT = (0.8, 1.2)
-BOOM_LENGTH = 2.85
-DIPPER_LENGTH = 1.5  # dipper pivot -> telescope at zero stroke
-TELESCOPE_TO_SHOVEL = 0.53  # telescope end -> shovel joint
-SHOVEL_LENGTH = 0.9  # shovel joint -> contact point
-DIPPER_OFFSET = math.pi / 2  # dipper line angle = q1 + q2 - DIPPER_OFFSET
-#: Joint ranges (lower, upper): rad, rad, m, rad.
-JOINT_LIMITS = tuple(_JOINT_LIMITS[name] for name in JOINT_NAMES)  # in JOINT_NAMES order
-#: Shovel point of `nominal_pose()` with the default frozen joints [m, cabin frame].
-NOMINAL_SHOVEL_XZ = (5.5, 0.5)
-#: A circle (centre [m], radius [m]) well inside the default 2-DOF workspace.
-RECOMMENDED_CIRCLE = ((5.5, 0.5), 0.8)
+from deepc_ros.core.kinematics import (
+    BOOM_LENGTH,
+    BOOM_PIVOT,
+    DIPPER_LENGTH,
+    DIPPER_OFFSET,
+    JOINT_LIMITS,
+    NOMINAL_SHOVEL,
+    NOMINAL_TELESCOPE,
+    SHOVEL_LENGTH,
+    TELESCOPE_TO_SHOVEL,
+    forward_kinematics,
+    nominal_pose,
+    reachable_2dof,
+)
 
 GRAVITY = 9.81
 _LOWER = np.array([lo for lo, _ in JOINT_LIMITS])
@@ -108,8 +91,8 @@ class M545Params:
     dt: float = 0.05  #: control period [s]
     substeps: int = 10  #: physics steps per period
     solver_iterations: int = 10  #: pymunk constraint iterations per physics step
-    telescope_stroke: float = 0.8  #: frozen telescope stroke in 2-DOF [m]
-    shovel_angle: float = 0.0  #: frozen shovel angle in 2-DOF [rad]
+    telescope_stroke: float = NOMINAL_TELESCOPE  #: frozen telescope stroke in 2-DOF [m]
+    shovel_angle: float = NOMINAL_SHOVEL  #: frozen shovel angle in 2-DOF [rad]
     initial_pose: tuple | None = None  #: joint positions at reset; None: nominal_pose()
     #: dead time of positive / negative commands per joint [s]
     dead_time_pos: tuple = (0.20, 0.15, 0.15, 0.10)
@@ -237,78 +220,7 @@ class M545Measurement:
     actuator_targets: np.ndarray = field(default_factory=lambda: np.zeros(4))
 
 
-# --- kinematics -------------------------------------------------------------------------------
-
-
-def _link2(telescope_stroke, shovel_angle):
-    """Dipper-pivot -> contact point vector in the dipper frame."""
-    along = DIPPER_LENGTH + telescope_stroke + TELESCOPE_TO_SHOVEL
-    return (
-        along + SHOVEL_LENGTH * np.cos(shovel_angle),
-        SHOVEL_LENGTH * np.sin(shovel_angle),
-    )
-
-
-def forward_kinematics(joint_positions) -> np.ndarray:
-    """Shovel contact point (x, z) [m] in the cabin frame; `joint_positions` (..., 4)."""
-    q = np.asarray(joint_positions, dtype=float)
-    q1, q2, s, q4 = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    t2 = q1 + q2 - DIPPER_OFFSET
-    t4 = t2 + q4
-    along = DIPPER_LENGTH + s + TELESCOPE_TO_SHOVEL
-    x = BOOM_PIVOT[0] + BOOM_LENGTH * np.cos(q1) + along * np.cos(t2) + SHOVEL_LENGTH * np.cos(t4)
-    z = BOOM_PIVOT[1] + BOOM_LENGTH * np.sin(q1) + along * np.sin(t2) + SHOVEL_LENGTH * np.sin(t4)
-    return np.stack([x, z], axis=-1)
-
-
-def inverse_kinematics_2dof(x, z, telescope_stroke=0.8, shovel_angle=0.0, margin=0.0):
-    """Boom and dipper angles (q1, q2) that put the shovel at (x, z), or None.
-
-    Telescope and shovel are fixed at the given values. Only the solution inside the joint
-    ranges shrunk by `margin` [rad] counts (the arm has one elbow branch inside its ranges).
-    """
-    ax, az = _link2(telescope_stroke, shovel_angle)
-    l2 = math.hypot(ax, az)
-    phi = math.atan2(az, ax)
-    dx, dz = x - BOOM_PIVOT[0], z - BOOM_PIVOT[1]
-    cos_g = (dx * dx + dz * dz - BOOM_LENGTH**2 - l2 * l2) / (2 * BOOM_LENGTH * l2)
-    if not -1.0 <= cos_g <= 1.0:
-        return None
-    for gamma in (-math.acos(cos_g), math.acos(cos_g)):
-        q1 = math.atan2(dz, dx) - math.atan2(
-            l2 * math.sin(gamma), BOOM_LENGTH + l2 * math.cos(gamma)
-        )
-        q2 = gamma + DIPPER_OFFSET - phi
-        q2 = (q2 + math.pi) % (2 * math.pi) - math.pi
-        if (
-            JOINT_LIMITS[0][0] + margin <= q1 <= JOINT_LIMITS[0][1] - margin
-            and JOINT_LIMITS[1][0] + margin <= q2 <= JOINT_LIMITS[1][1] - margin
-        ):
-            return q1, q2
-    return None
-
-
-def reachable_2dof(x, z, telescope_stroke=0.8, shovel_angle=0.0, margin=0.05):
-    """Whether the shovel can reach (x, z) with boom and dipper only (arrays broadcast).
-
-    `margin` [rad] keeps boom and dipper that far inside their ranges.
-    """
-    xs, zs = np.broadcast_arrays(np.asarray(x, dtype=float), np.asarray(z, dtype=float))
-    out = np.array(
-        [
-            inverse_kinematics_2dof(a, b, telescope_stroke, shovel_angle, margin) is not None
-            for a, b in zip(xs.ravel(), zs.ravel(), strict=True)
-        ],
-        dtype=bool,
-    ).reshape(xs.shape)
-    return bool(out) if out.ndim == 0 else out
-
-
-def nominal_pose(telescope_stroke=0.8, shovel_angle=0.0) -> np.ndarray:
-    """Joint positions (4,) with the shovel at NOMINAL_SHOVEL_XZ (if reachable there)."""
-    sol = inverse_kinematics_2dof(*NOMINAL_SHOVEL_XZ, telescope_stroke, shovel_angle)
-    q1, q2 = sol if sol is not None else (0.5, 0.0)
-    return np.array([q1, q2, telescope_stroke, shovel_angle])
+# --- measurement noise -----------------------------------------------------------------------
 
 
 def apply_noise(y, eta: float, w) -> np.ndarray:
@@ -755,16 +667,8 @@ class M545Sim:
 
 
 __all__ = [
-    "JOINT_NAMES",
-    "JOINT_LIMITS",
     "M545Measurement",
     "M545Params",
     "M545Sim",
-    "NOMINAL_SHOVEL_XZ",
-    "RECOMMENDED_CIRCLE",
     "apply_noise",
-    "forward_kinematics",
-    "inverse_kinematics_2dof",
-    "nominal_pose",
-    "reachable_2dof",
 ]

@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from deepc_ros.core.deepc import SOLVERS
+from deepc_ros.core.kinematics import RECOMMENDED_CIRCLE
 from deepc_ros.core.metrics import CRITICAL_BAND
-from deepc_ros.sim.m545 import RECOMMENDED_CIRCLE
 from deepc_ros.tools.pipeline import (
     ONLINE_COLUMNS,
     ONLINE_EVERY,

@@ -29,13 +29,10 @@ import numpy as np
 from deepc_ros.core import metrics
 from deepc_ros.core.channels import ACTIVE_JOINTS, POINT_NAMES
 from deepc_ros.core.deepc import GOOD_STATUSES
+from deepc_ros.core.kinematics import RECOMMENDED_CIRCLE, inverse_kinematics_2dof
 from deepc_ros.core.online import DEFAULT_EVERY, window_problem
 from deepc_ros.core.reference import CircleReference
-from deepc_ros.sim.m545 import (
-    RECOMMENDED_CIRCLE,
-    M545Params,
-    inverse_kinematics_2dof,
-)
+from deepc_ros.sim.m545 import M545Params
 
 #: DeePC settings of the demo (thesis §5.2.4 procedure on this simulator, see deepc_tune).
 #: pairing 'same': build_hankel puts u_k = the command sent in answer to measurement k.

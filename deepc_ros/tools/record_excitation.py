@@ -27,11 +27,12 @@ from sensor_msgs.msg import Imu, JointState
 
 from deepc_ros.bagio import BagError
 from deepc_ros.core.channels import ACTIVE_JOINTS
+from deepc_ros.core.kinematics import JOINT_LIMITS, inverse_kinematics_2dof
 from deepc_ros.nodes.common import command_type, destroy_all
 from deepc_ros.nodes.data_collector import DataCollector
 from deepc_ros.nodes.excitation import ExcitationNode
 from deepc_ros.nodes.m545_sim import M545SimNode
-from deepc_ros.sim.m545 import JOINT_LIMITS, M545Params, inverse_kinematics_2dof
+from deepc_ros.sim.m545 import M545Params
 
 
 def _params(values: dict) -> list[Parameter]:
