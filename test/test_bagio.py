@@ -10,17 +10,12 @@ import pytest
 from rosbags.highlevel import AnyReader
 from rosbags.rosbag2 import Reader
 
-from deepc_ros.bagio import (
-    LOCK_NAME,
-    BagError,
-    BagRecorder,
-    bag_infos,
-    main,
-    needs_recovery,
-    read_series,
-    recover_bag,
-    typestore,
-)
+from deepc_ros.bagio import BagError
+from deepc_ros.bagio.__main__ import main
+from deepc_ros.bagio.common import LOCK_NAME, typestore
+from deepc_ros.bagio.read import bag_infos, read_series
+from deepc_ros.bagio.record import BagRecorder
+from deepc_ros.bagio.repair import needs_recovery, recover_bag
 from deepc_ros.core.channels import JOINT_NAMES
 
 TS = typestore()
@@ -156,7 +151,7 @@ KILLED = textwrap.dedent(
     import os, sys
     sys.path.insert(0, {test_dir!r})
     from test_bagio import joint_state, T0, PERIOD
-    from deepc_ros.bagio import BagRecorder
+    from deepc_ros.bagio.record import BagRecorder
     rec = BagRecorder(sys.argv[1], storage=sys.argv[2], flush_period=0.5,
                       split_duration=float(sys.argv[3]))
     rec.open()
@@ -273,7 +268,7 @@ FULL = textwrap.dedent(
     import resource, signal, sys
     sys.path.insert(0, {test_dir!r})
     from test_bagio import joint_state, T0, PERIOD
-    from deepc_ros.bagio import BagRecorder, BagError
+    from deepc_ros.bagio.record import BagRecorder, BagError
     signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
     rec = BagRecorder(sys.argv[1], flush_period=0.5, compress=False)
     rec.open()

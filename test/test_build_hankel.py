@@ -238,7 +238,7 @@ def test_gaps_and_ranges_are_errors_naming_the_time():
 
 
 def test_align_window_channels_and_missing(bags):
-    from deepc_ros.bagio import read_series
+    from deepc_ros.bagio.read import read_series
 
     series = read_series([bags["good"]])
     cmd, q, xz = bags["rec"]
@@ -590,7 +590,7 @@ def _predict(data, u, y):
 
 @pytest.mark.parametrize("name, moving", [("m545_2dof", 2), ("m545_4dof", 4)])
 def test_sample_bags_build_and_predict_held_out_data(name, moving, tmp_path):
-    from deepc_ros.bagio import read_series
+    from deepc_ros.bagio.read import read_series
 
     bag = REPO / "bags" / name
     series = read_series([bag])

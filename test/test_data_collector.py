@@ -19,7 +19,10 @@ from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 from std_srvs.srv import SetBool
 
-from deepc_ros.bagio import LOCK_NAME, BagError, bag_infos, needs_recovery, read_series
+from deepc_ros.bagio import BagError
+from deepc_ros.bagio.common import LOCK_NAME
+from deepc_ros.bagio.read import bag_infos, read_series
+from deepc_ros.bagio.repair import needs_recovery
 from deepc_ros.core.channels import ACTIVE_JOINTS, JOINT_NAMES
 from deepc_ros.core.excitation import DEFAULT_HALF_WIDTH
 from deepc_ros.core.hankel import persistency_of_excitation

@@ -22,7 +22,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deepc_ros.bagio import bag_infos
+from deepc_ros.bagio.read import bag_infos
 from deepc_ros.core.channels import JOINT_LIMITS
 from deepc_ros.core.resample import JOINT_STATES
 from deepc_ros.tools import demo

@@ -17,7 +17,8 @@ recording on the grid the way the controller would have seen it:
   A window may also start or end at most one period beyond the first or last sample.
 
 A series is anything with ``t`` (k,) seconds, ``names`` (tuple) and ``values`` (k, len(names)),
-such as ``deepc_ros.bagio.Series``. Pure numpy.
+such as `Series`, what ``deepc_ros.bagio.read.read_series`` returns per role; ROS-free code
+(a simulated collection, a test) builds the same without a bag. Pure numpy.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -33,6 +34,16 @@ from deepc_ros.core.channels import JOINT_NAMES, POINT_NAMES
 
 #: Series role (bag topic) each kind of channel comes from.
 COMMANDS, JOINT_STATES, SHOVEL = "commands", "joint_states", "shovel_position"
+#: Roles recorded beside them (chassis IMU, the controller's reference in use).
+IMU, REFERENCE_POINT = "imu", "reference_point"
+#: Default topic of each role (docs/design.md, the ROS interface).
+DEFAULT_TOPICS: dict[str, str] = {
+    JOINT_STATES: "joint_states",
+    SHOVEL: "shovel_position",
+    COMMANDS: "joint_velocity_commands",
+    IMU: "imu",
+    REFERENCE_POINT: "reference_point",
+}
 #: A gap is an interval between consecutive samples longer than this many periods: one lost
 #: message (2 periods) is bridged, two lost in a row (3 periods) are not; 0.5 for jitter.
 GAP_PERIODS = 2.5
@@ -40,6 +51,66 @@ GAP_PERIODS = 2.5
 
 class ResampleError(ValueError):
     """Recorded data that cannot be put on the control grid (missing, gap, out of range)."""
+
+
+@dataclass(frozen=True)
+class Series:
+    """One role (topic) of one or more recordings as arrays.
+
+    t (k,) seconds on the common axis (for bags: receive time, 0 = start of the first bag);
+    values (k, len(names)); bag_index (k,) which of `bags` each row came from; bag_start
+    (len(bags),) where each bag starts on the t axis. A ROS-free recording is one bag named
+    by `bags` (default one unnamed bag starting at 0); `topic` defaults to the role's
+    DEFAULT_TOPICS name.
+    """
+
+    role: str
+    names: tuple[str, ...]
+    t: np.ndarray
+    values: np.ndarray
+    topic: str = ""
+    msgtype: str = ""
+    bags: tuple[str, ...] = ("",)
+    bag_index: np.ndarray | None = None
+    bag_start: np.ndarray | None = None
+
+    def __post_init__(self):
+        t = np.asarray(self.t, dtype=float).reshape(-1)
+        values = np.asarray(self.values, dtype=float).reshape(t.size, len(self.names))
+        set_ = object.__setattr__
+        set_(self, "names", tuple(self.names))
+        set_(self, "t", t)
+        set_(self, "values", values)
+        set_(self, "topic", self.topic or DEFAULT_TOPICS.get(self.role, self.role))
+        set_(self, "bags", tuple(self.bags))
+        if self.bag_index is None:
+            set_(self, "bag_index", np.zeros(t.size, dtype=int))
+        if self.bag_start is None:
+            set_(self, "bag_start", np.zeros(len(self.bags)))
+
+    @property
+    def bag(self) -> str:
+        """The source bag when the series comes from one bag (ValueError otherwise)."""
+        if len(self.bags) != 1:
+            raise ValueError(f"series spans {len(self.bags)} bags; use bags and bag_index")
+        return self.bags[0]
+
+    def column(self, name: str) -> np.ndarray:
+        """Values of one channel."""
+        if name not in self.names:
+            raise KeyError(f"{self.role} has no channel '{name}' (has {', '.join(self.names)})")
+        return self.values[:, self.names.index(name)]
+
+    def window(self, start: float, stop: float, bag: int = 0) -> Series:
+        """Rows with start <= t - bag_start[bag] < stop from bag number `bag` of `bags`."""
+        rel = self.t - self.bag_start[bag]
+        keep = (self.bag_index == bag) & (rel >= start) & (rel < stop)
+        return replace(
+            self, t=self.t[keep], values=self.values[keep], bag_index=self.bag_index[keep]
+        )
+
+    def __len__(self) -> int:
+        return int(self.t.size)
 
 
 @dataclass(frozen=True)

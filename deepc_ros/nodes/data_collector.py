@@ -1,6 +1,6 @@
 """`data_collector` node: records the DeePC topics to a crash-safe rosbag2 bag.
 
-Thin wrapper of `deepc_ros.bagio.BagRecorder`: raw (serialized) subscriptions, so nothing is
+Thin wrapper of `deepc_ros.bagio.record.BagRecorder`: raw (serialized) subscriptions, so nothing is
 deserialized on the hot path; bag time is the node's ROS time when a message arrives (sim time
 with use_sim_time:=true). Topics are found by polling the ROS graph (their type comes from the
 publishers), so a topic that appears later is recorded from then on and an absent one (e.g.
@@ -26,7 +26,7 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from std_srvs.srv import SetBool
 
-from deepc_ros.bagio import RECORD_TOPICS, STORAGES, BagError, BagRecorder
+from deepc_ros.bagio.record import RECORD_TOPICS, STORAGES, BagError, BagRecorder
 
 NODE_NAME = "data_collector"
 #: (name, default, description)

@@ -509,7 +509,8 @@ def read_bags(
     bags: Sequence[str | Path], topics: Mapping[str, str] | None = None, progress: bool = False
 ) -> list[dict]:
     """Series of every bag (deepc_ros.bagio.read_series); BuildError naming an unreadable bag."""
-    from deepc_ros.bagio import BagError, read_series
+    from deepc_ros.bagio import BagError
+    from deepc_ros.bagio.read import read_series
 
     topics = {**DEFAULT_TOPICS, **(topics or {})}
     out = []
