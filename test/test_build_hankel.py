@@ -1,4 +1,5 @@
-"""build_hankel: resampling to the control grid, the artifact, PE refusal, bad input, auto windows.
+"""build_hankel and core.artifact: resampling to the control grid, the artifact, PE refusal, bad
+input, window choice, the defaults, the coverage verdict.
 
 Bags are written here with rosbags (MCAP, format 9) from a small kinematic arm: joint velocity
 commands -> first-order valve lag -> joint angles -> shovel point. The sample bags in bags/ are
@@ -16,6 +17,8 @@ import pytest
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.typesys import Stores, get_typestore
 
+from deepc_ros.bagio.read import read_bags
+from deepc_ros.core import artifact as art
 from deepc_ros.core.channels import JOINT_NAMES
 from deepc_ros.core.deepc import DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
@@ -162,6 +165,19 @@ def bags(tmp_path_factory):
     return out
 
 
+#: The sizes most tests here were written for (the builder's defaults before they became the
+#: real-time controller's T_ini 10).
+SIZES = {"t_ini": 20, "n": 20}
+
+
+def _build(bags, out=None, report_dir=None, **settings):
+    """Read `bags` and build as BuildConfig(**SIZES, **settings) says; write `out` if given."""
+    bags = [str(b) for b in bags]
+    res = art.build_result(read_bags(bags), bags, art.BuildConfig(**{**SIZES, **settings}))
+    res.write(out, report_dir)
+    return res.data
+
+
 def _run(argv, capsys):
     rc = bh.main([str(a) for a in argv])
     cap = capsys.readouterr()
@@ -274,6 +290,8 @@ def test_build_2dof_artifact_loads_and_feeds_deepc(bags, tmp_path, capsys):
             -1.0,
             "--ref-radius",
             0.4,
+            "--t-ini",
+            20,
         ],
         capsys,
     )
@@ -312,7 +330,7 @@ def test_build_2dof_artifact_loads_and_feeds_deepc(bags, tmp_path, capsys):
 
 
 def test_build_4dof_and_joint_outputs_via_python_api(bags, tmp_path):
-    data = bh.build_artifact(
+    data = _build(
         [bags["four"]],
         tmp_path / "four.npz",
         windows=["0.5:29.5"],
@@ -325,8 +343,8 @@ def test_build_4dof_and_joint_outputs_via_python_api(bags, tmp_path):
     assert loaded.meta["fitness"]["coverage"] is None  # no reference given
     assert loaded.meta["fitness"]["smoothness"] > 0.5
     # out=None builds without writing.
-    mem = bh.build_artifact([bags["four"]], None, inputs=JOINT_NAMES, outputs=("x", "z"))
-    (whole,) = mem.meta["windows"]  # no --window: all of the bag
+    mem = _build([bags["four"]], None, inputs=JOINT_NAMES, outputs=("x", "z"), windows=[":"])
+    (whole,) = mem.meta["windows"]  # --window ':' : all of the bag
     assert whole["start"] < 0.05 and whole["stop"] > 29.9 and whole["samples"] >= 597
 
 
@@ -353,8 +371,8 @@ def test_zero_phase_smoothing_denoises_without_delay_and_not_across_gaps():
 
 
 def test_smooth_outputs_changes_the_outputs_only_and_is_recorded(bags):
-    raw = bh.build_artifact([bags["good"]], None, windows=["2:12"])
-    sm = bh.build_artifact([bags["good"]], None, windows=["2:12"], smooth_outputs_hz=1.0)
+    raw = _build([bags["good"]], None, windows=["2:12"])
+    sm = _build([bags["good"]], None, windows=["2:12"], smooth_outputs_hz=1.0)
     np.testing.assert_array_equal(sm.Up, raw.Up)
     np.testing.assert_array_equal(sm.Uf, raw.Uf)
     assert not np.array_equal(sm.Yp, raw.Yp)
@@ -364,17 +382,17 @@ def test_smooth_outputs_changes_the_outputs_only_and_is_recorded(bags):
 
 def test_windows_across_bags_and_whole_bags(bags, tmp_path):
     good, far = bags["good"], bags["far"]
-    per_bag = bh.build_artifact([good, far], None, windows=["0@2:12", "1@5:15"])
+    per_bag = _build([good, far], None, windows=["0@2:12", "1@5:15"])
     assert [w["bag"] for w in per_bag.meta["windows"]] == [str(good), str(far)]
-    every = bh.build_artifact([good, far], None, windows=["2:12"])
+    every = _build([good, far], None, windows=["2:12"])
     assert every.window_lengths == (200, 200)
-    with pytest.raises(bh.BuildError, match="no bag 2"):
-        bh.build_artifact([good, far], None, windows=["2@2:12"])
+    with pytest.raises(art.BuildError, match="no bag 2"):
+        _build([good, far], None, windows=["2@2:12"])
 
 
 def test_report_has_markdown_and_plots(bags, tmp_path):
     report = tmp_path / "report"
-    bh.build_artifact(
+    _build(
         [bags["good"]],
         tmp_path / "h.npz",
         windows=["1:20"],
@@ -392,7 +410,7 @@ def test_report_has_markdown_and_plots(bags, tmp_path):
 def test_reference_path_files(tmp_path, bags):
     csv_file = tmp_path / "ref.csv"
     csv_file.write_text("t,x,z\n0,4.0,-1.0\n2,4.0,-0.5\n4,4.5,-0.5\n")
-    path = bh.load_path_file(csv_file)
+    path = art.load_path_file(csv_file)
     assert np.allclose(path.points([1.0, 3.0]), [[4.0, -0.75], [4.25, -0.5]])
     yml = tmp_path / "ref.yaml"
     poses = [
@@ -407,13 +425,13 @@ def test_reference_path_files(tmp_path, bags):
     ]
     # As `ros2 topic echo --once /reference` prints it: one YAML document, then '---'.
     yml.write_text(json.dumps({"header": {"frame_id": "cabin"}, "poses": poses}) + "\n---\n")
-    ypath = bh.load_path_file(yml)
+    ypath = art.load_path_file(yml)
     assert np.allclose(ypath.times, [0, 1, 2, 3, 4]) and np.allclose(ypath.pts[-1], [4.4, -1.0])
     bad = tmp_path / "bad.csv"
     bad.write_text("a,b\n1,2\n")
-    with pytest.raises(bh.BuildError, match="x and z"):
-        bh.load_path_file(bad)
-    data = bh.build_artifact([bags["good"]], None, windows=["1:20"], reference=path)
+    with pytest.raises(art.BuildError, match="x and z"):
+        art.load_path_file(bad)
+    data = _build([bags["good"]], None, windows=["1:20"], reference=path)
     assert data.meta["reference"]["type"] == "path" and data.meta["fitness"]["recognition"] >= 0
 
 
@@ -532,6 +550,8 @@ def test_auto_windows_pick_the_covering_window(bags, tmp_path, capsys):
             "--ref-radius",
             0.3,
             "--no-progress",
+            "--t-ini",
+            20,
         ],
         capsys,
     )
@@ -544,14 +564,14 @@ def test_auto_windows_pick_the_covering_window(bags, tmp_path, capsys):
     # Sized for hr_y = 2.5: 200 columns + L - 1 samples.
     assert win["samples"] == 239 and meta["hr_y"] == pytest.approx(2.5)
     # The same pick as scoring both bags' best windows by hand.
-    far_only = bh.build_artifact(
+    far_only = _build(
         [bags["far"]], None, auto_windows=1, reference=CircleReference(center, 0.3, 10.0)
     )
     assert far_only.meta["fitness"]["coverage"] < meta["fitness"]["coverage"]
 
 
 def test_auto_windows_several_do_not_overlap(bags):
-    data = bh.build_artifact(
+    data = _build(
         [bags["good"]],
         None,
         auto_windows=3,
@@ -561,8 +581,8 @@ def test_auto_windows_several_do_not_overlap(bags):
     assert len(wins) == 3
     assert all(a[1] <= b[0] + 1e-9 for a, b in zip(wins[:-1], wins[1:], strict=True))
     assert data.hr_y == pytest.approx(2.5, abs=0.05)
-    with pytest.raises(bh.BuildError, match="non-overlapping"):
-        bh.build_artifact(
+    with pytest.raises(art.BuildError, match="non-overlapping"):
+        _build(
             [bags["constant"]],
             None,
             auto_windows=2,
@@ -601,10 +621,10 @@ def test_sample_bags_build_and_predict_held_out_data(name, moving, tmp_path):
         if np.all(np.isfinite(cmds.column(n))) and np.std(cmds.column(n)) > 1e-6
     ]
     assert len(inputs) == moving
-    whole = bh.build_artifact([bag], None, inputs=inputs, outputs=("x", "z"))
+    whole = _build([bag], None, inputs=inputs, outputs=("x", "z"), windows=[":"])
     assert whole.pe().is_pe and whole.meta["windows"][0]["samples"] > 1100  # all ~60 s
     out = tmp_path / "s.npz"
-    bh.build_artifact([bag], out, inputs=inputs, outputs=("x", "z"), windows=["5:35"])
+    _build([bag], out, inputs=inputs, outputs=("x", "z"), windows=["5:35"])
     loaded = HankelData.load(out)
     assert loaded.pe().is_pe and loaded.m == moving and loaded.columns == 600 - 39
     DeePC(loaded, DeePCConfig(t_ini=20, n=20, dt=DT, Q=1.0, R=0.1))  # accepted as it is

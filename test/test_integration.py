@@ -22,11 +22,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from deepc_ros.bagio.read import bag_infos
+from deepc_ros.bagio.read import bag_infos, read_bags
 from deepc_ros.core.channels import JOINT_LIMITS
 from deepc_ros.core.resample import JOINT_STATES
 from deepc_ros.tools import demo
-from deepc_ros.tools.build_hankel import read_bags
 from deepc_ros.tools.pipeline import PipelineError, Scenario, build, closed_loop, run_scenario
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -122,17 +121,17 @@ def test_the_pipeline_hands_its_solver_choice_to_the_node_as_parameters(tmp_path
 def test_with_noise_the_window_choice_is_scored_on_the_smoothed_outputs(tmp_path, monkeypatch):
     """The held-out prediction error that picks one or two windows sees the data the artifact
     is built from: with noise the smoothed outputs, not the raw noisy ones."""
+    from deepc_ros.core import artifact as art
     from deepc_ros.tools import pipeline as pl
-    from deepc_ros.tools.build_hankel import read_bags
 
     seen = []
-    orig = pl.held_out_error
+    orig = art.held_out_error
 
     def spy(data, series_list, sources):
         seen.append(series_list)
         return orig(data, series_list, sources)
 
-    monkeypatch.setattr(pl, "held_out_error", spy)
+    monkeypatch.setattr(art, "held_out_error", spy)
     raw = read_bags([str(_need(BAG_2DOF))])[0]["shovel_position"].values
     for noise, smoothed in ((0.0, False), (0.02, True)):
         seen.clear()

@@ -268,3 +268,17 @@ def read_series(
             bag_start=bag_start,
         )
     return out
+
+
+def read_bags(
+    bag_paths: Iterable[str | Path], topics: Mapping[str, str] | None = None
+) -> list[dict[str, Series]]:
+    """`read_series` of every bag on its own (one mapping role -> Series per bag, in order):
+    what `deepc_ros.core.artifact.build` takes. BagError "cannot read bag B: ..." naming it."""
+    out = []
+    for bag in bag_paths:
+        try:
+            out.append(read_series([bag], topics=topics))
+        except (BagError, OSError) as exc:
+            raise BagError(f"cannot read bag {bag}: {exc}") from None
+    return out

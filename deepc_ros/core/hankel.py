@@ -7,6 +7,10 @@ rows are the "past" and the last n block rows the "future". Several recorded win
 so no column straddles a gap between windows.
 
 The artifact is one ``.npz`` (DESIGN.md section 6) that loads with ``allow_pickle=False``.
+Beside ``Up, Yp, Uf, Yf`` and ``meta`` it may hold ``recorded_<name>`` arrays
+(`HankelData.recorded`: what the windows recorded besides the Hankel data, e.g. the joint
+positions for a coverage check); readers that do not know them ignore them, and artifacts
+without them load as before.
 """
 
 from __future__ import annotations
@@ -25,6 +29,8 @@ from deepc_ros.core.channels import unit_of
 
 ARTIFACT_FORMAT = "deepc_ros.hankel"
 ARTIFACT_VERSION = 1
+#: Prefix of the optional arrays of `HankelData.recorded` in the .npz.
+RECORDED_PREFIX = "recorded_"
 #: The Hankel ratio the thesis recommends (Fig. 5.1: sweet spot 2 <= hr_y <= 2.5).
 RECOMMENDED_HR_Y = 2.5
 
@@ -158,6 +164,9 @@ class HankelData:
     output_names: tuple[str, ...] = ()
     window_lengths: tuple[int, ...] = ()
     meta: dict = field(default_factory=dict)
+    #: Signals of the windows on the control grid that are not Hankel data (name -> (T, k)
+    #: array, windows concatenated), e.g. ``joint_positions`` for the coverage verdict.
+    recorded: dict = field(default_factory=dict)
 
     def __post_init__(self):
         self.t_ini, self.n = int(self.t_ini), int(self.n)
@@ -194,6 +203,7 @@ class HankelData:
                 f"{len(self.output_names)} output names for p={p}"
             )
         self.window_lengths = tuple(int(t) for t in self.window_lengths)
+        self.recorded = {str(k): np.asarray(v, dtype=float) for k, v in self.recorded.items()}
 
     # --- construction --------------------------------------------------------------------
     @classmethod
@@ -267,6 +277,7 @@ class HankelData:
             Yf=np.hstack([self.Yf, Hy[k_y:]]),
             window_lengths=lengths,
             meta=dict(self.meta),
+            recorded=dict(self.recorded),
         )
 
     # --- properties ----------------------------------------------------------------------
@@ -364,6 +375,7 @@ class HankelData:
             Uf=self.Uf,
             Yf=self.Yf,
             meta=np.array(json.dumps(meta)),
+            **{RECORDED_PREFIX + k: v for k, v in self.recorded.items()},
         )
         tmp.replace(path)  # atomic: a crash never leaves a half-written artifact
         self.meta = meta
@@ -383,6 +395,11 @@ class HankelData:
                         f"{path} is not a deepc_ros Hankel artifact (missing {', '.join(missing)})"
                     )
                 arrays = {k: np.array(z[k]) for k in ("Up", "Yp", "Uf", "Yf")}
+                recorded = {
+                    k[len(RECORDED_PREFIX) :]: np.array(z[k])
+                    for k in z.files
+                    if k.startswith(RECORDED_PREFIX)
+                }
                 meta_raw = str(z["meta"][()])
         except ArtifactError:
             raise
@@ -399,7 +416,7 @@ class HankelData:
                 f"{path}: artifact version {meta.get('version')} is not supported "
                 f"(this deepc_ros reads version {ARTIFACT_VERSION}); rebuild it with build_hankel"
             )
-        for k, a in arrays.items():
+        for k, a in {**arrays, **recorded}.items():
             if a.ndim != 2 or not np.all(np.isfinite(a)):
                 raise ArtifactError(f"{path}: matrix {k} is not a finite 2-D array")
         try:
@@ -412,6 +429,7 @@ class HankelData:
                 output_names=tuple(meta["output_names"]),
                 window_lengths=tuple(meta.get("window_lengths", ())),
                 meta=meta,
+                recorded=recorded,
             )
         except (KeyError, TypeError, ValueError) as exc:
             raise ArtifactError(f"{path}: inconsistent artifact ({exc})") from None

@@ -125,21 +125,20 @@ def nominal_pose(telescope_stroke=NOMINAL_TELESCOPE, shovel_angle=NOMINAL_SHOVEL
     return np.array([q1, q2, telescope_stroke, shovel_angle])
 
 
-def joint_lever_arms(joint_positions=None) -> np.ndarray:
-    """How far the shovel point moves per unit of each joint at a pose, (4,) [m/rad, m/m].
+def jacobian(joint_positions) -> np.ndarray:
+    """d(x, z)/dq of the shovel point at `joint_positions` (..., 4): shape (..., 2, 4).
 
-    The norm of each column of the kinematics' Jacobian d(x, z)/dq (central differences);
-    `joint_positions` default: `nominal_pose()`. Dividing a shovel-space distance by it gives
-    the joint motion that alone moves the shovel point that far.
+    Central differences of `forward_kinematics` (exact to ~1e-9 here): column j is how fast
+    the shovel point moves per unit of joint j [m/rad, m/m].
     """
-    q = nominal_pose() if joint_positions is None else np.asarray(joint_positions, dtype=float)
+    q = np.asarray(joint_positions, dtype=float)
     h = 1e-6
-    out = np.empty(4)
+    cols = []
     for j in range(4):
         dq = np.zeros(4)
         dq[j] = h
-        out[j] = np.linalg.norm(forward_kinematics(q + dq) - forward_kinematics(q - dq)) / (2 * h)
-    return out
+        cols.append((forward_kinematics(q + dq) - forward_kinematics(q - dq)) / (2 * h))
+    return np.stack(cols, axis=-1)
 
 
 __all__ = [
@@ -157,7 +156,7 @@ __all__ = [
     "TELESCOPE_TO_SHOVEL",
     "forward_kinematics",
     "inverse_kinematics_2dof",
-    "joint_lever_arms",
+    "jacobian",
     "nominal_pose",
     "reachable_2dof",
 ]

@@ -156,8 +156,12 @@ def write_report(
     reference_points=None,
     radius: float = DEFAULT_COVERAGE_RADIUS,
     artifact: str | Path | None = None,
+    coverage=None,
 ) -> Path:
-    """Write ``report.md`` and the four PNGs into `directory`; returns the Markdown path."""
+    """Write ``report.md`` and the four PNGs into `directory`; returns the Markdown path.
+
+    `coverage`: the reference-coverage verdict (core.artifact.CoverageVerdict), if any.
+    """
     out = Path(directory)
     out.mkdir(parents=True, exist_ok=True)
     plot_timeseries(out / PLOTS["timeseries"], windows, data.input_names, data.output_names)
@@ -197,6 +201,12 @@ def write_report(
         "data snippets |",
         f"| overall | {_fmt(scores.overall)} | mean of the available scores |",
         "",
+    ]
+    if coverage is not None:
+        lines += [f"Coverage verdict: {coverage.describe()}.", ""]
+        if not coverage.ok:
+            lines += [f"**Warning**: {coverage.warning()}.", ""]
+    lines += [
         "Details:",
         "",
         "```json",

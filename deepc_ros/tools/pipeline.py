@@ -360,75 +360,40 @@ def build(sc: Scenario, bags, out: str | Path, report_dir: str | Path | None = N
     """Hankel artifact from `bags` for this scenario's sizes and circle -> HankelData.
 
     With several candidate window counts (Scenario.windows) each is built and the one with
-    the lowest held-out prediction error is written (`held_out_error`).
+    the lowest held-out prediction error is written (core.artifact.build).
     """
-    from deepc_ros.tools.build_hankel import (
-        BuildError,
-        build_from_series,
-        read_bags,
-        roles_needed,
-        smooth_output_series,
-    )
+    from deepc_ros.bagio import BagError
+    from deepc_ros.bagio.read import read_bags
+    from deepc_ros.core.artifact import BuildConfig, BuildError, build_result
 
     p = sc.controller_params()
     bags = [str(b) for b in bags]
-    common = dict(
-        t_ini=int(p["t_ini"]),
-        n=int(p["n"]),
-        dt=0.05,
-        inputs=ACTIVE_JOINTS[sc.dof],
-        outputs=tuple(sc.outputs),
-        reference=sc.reference(),
-        smooth_outputs_hz=sc.smooth_outputs_hz(),
-    )
     choices = sc.windows()
     try:
-        series = read_bags(bags)
-        if choices is None:
-            return build_from_series(series, bags, str(out), report_dir=report_dir, **common)
-        k = choices[0]
-        if len(choices) > 1:
-            # scored on the data the artifact is built from (smoothed outputs, when smoothing)
-            held_out = series
-            if common["smooth_outputs_hz"] is not None:
-                need = roles_needed(common["inputs"], common["outputs"])
-                held_out = smooth_output_series(series, bags, need, common["smooth_outputs_hz"])
-            scored = []
-            for c in choices:
-                d = build_from_series(series, bags, None, auto_windows=c, hr_y=sc.hr_y, **common)
-                scored.append((held_out_error(d, held_out, bags), c))
-            k = min(scored, key=lambda e: (not math.isfinite(e[0]), e[0]))[1]
-        return build_from_series(
-            series, bags, str(out), auto_windows=k, hr_y=sc.hr_y, report_dir=report_dir, **common
+        cfg = BuildConfig(
+            t_ini=int(p["t_ini"]),
+            n=int(p["n"]),
+            dt=0.05,
+            inputs=ACTIVE_JOINTS[sc.dof],
+            outputs=tuple(sc.outputs),
+            reference=sc.reference(),
+            smooth_outputs_hz=sc.smooth_outputs_hz(),
+            windows=(":",) if choices is None else None,
+            auto_windows=choices,
+            hr_y=sc.hr_y,
         )
-    except BuildError as exc:
+        result = build_result(read_bags(bags), bags, cfg)
+        result.write(out, report_dir)
+    except (BuildError, BagError) as exc:
         raise PipelineError(f"build_hankel: {exc}") from None
+    return result.data
 
 
 def held_out_error(data, series_list, sources) -> float:
-    """Mean held-out N-step prediction error [output units] of `data` over the recordings.
+    """Mean held-out N-step prediction error of `data` (core.artifact.held_out_error)."""
+    from deepc_ros.core.artifact import held_out_error as error
 
-    Every recording is put on the control grid whole; the artifact's own windows are
-    excluded (fitness.prediction_error). nan if no recording can be gridded whole.
-    """
-    from deepc_ros.core.fitness import prediction_error
-    from deepc_ros.core.resample import ResampleError, align_window, data_span
-    from deepc_ros.tools.build_hankel import roles_needed
-
-    inputs, outputs = data.input_names, data.output_names
-    errors = []
-    for series, source in zip(series_list, sources, strict=True):
-        try:
-            lo, hi = data_span(series, list(roles_needed(inputs, outputs)))
-            t, u, y = align_window(series, lo, hi, data.dt, inputs, outputs)
-        except ResampleError:
-            continue  # a gap: this recording cannot be scored as one piece
-        spans = [(w["start"], w["stop"]) for w in data.meta.get("windows", [])
-                 if w.get("bag") == source]  # fmt: skip
-        e = prediction_error(data, t, u, y, exclude=spans)
-        if math.isfinite(e):
-            errors.append(e)
-    return float(np.mean(errors)) if errors else math.nan
+    return error(data, series_list, sources)
 
 
 @dataclass
