@@ -13,7 +13,7 @@ from rosbags.rosbag2 import Reader
 from deepc_ros.bagio import BagError
 from deepc_ros.bagio.__main__ import main
 from deepc_ros.bagio.common import LOCK_NAME, typestore
-from deepc_ros.bagio.read import bag_infos, read_series
+from deepc_ros.bagio.read import bag_infos, read_bags, read_series
 from deepc_ros.bagio.record import BagRecorder
 from deepc_ros.bagio.repair import needs_recovery, recover_bag
 from deepc_ros.core.channels import JOINT_NAMES
@@ -327,3 +327,34 @@ def test_command_line_recover_and_info(tmp_path, capsys):
     assert main(["info", str(bag)]) == 0
     out = capsys.readouterr().out
     assert "/joint_states" in out and "sensor_msgs/msg/JointState" in out
+
+
+def test_python_dash_m_recover_repairs_a_killed_recording(tmp_path):
+    """`python -m deepc_ros.bagio recover BAG` (the package's __main__) repairs the bag, says
+    so, and a second run finds it complete; a missing bag is one line on stderr, exit 1."""
+    bag = tmp_path / "bag"
+    kill_during_recording(bag)
+    assert needs_recovery(bag)
+
+    def run(*args):
+        cmd = [sys.executable, "-m", "deepc_ros.bagio", *map(str, args)]
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=60)
+
+    first = run("recover", bag)
+    assert first.returncode == 0, first.stderr
+    assert first.stdout.strip() == f"{bag}: recovered 1 bag(s)"
+    assert not needs_recovery(bag) and len(read_series([bag])["joint_states"]) > 280
+    again = run("recover", bag)
+    assert again.returncode == 0 and again.stdout.strip() == f"{bag}: complete"
+    missing = run("recover", tmp_path / "nope")
+    assert missing.returncode == 1 and missing.stderr.count("\n") == 1
+    assert "does not exist" in missing.stderr and "Traceback" not in missing.stderr
+
+
+def test_read_bags_reads_each_bag_on_its_own_and_names_a_bad_one(tmp_path):
+    a, b = record(tmp_path / "a", n=40), record(tmp_path / "b", n=20)
+    per_bag = read_bags([a.path, b.path])
+    assert [len(s["joint_states"]) for s in per_bag] == [40, 20]
+    assert per_bag[1]["joint_states"].bag == str(b.path) and per_bag[1]["joint_states"].t[0] == 0
+    with pytest.raises(BagError, match=f"cannot read bag {tmp_path / 'nope'}: .*does not exist"):
+        read_bags([a.path, tmp_path / "nope"])

@@ -6,6 +6,7 @@ commands -> first-order valve lag -> joint angles -> shovel point. The sample ba
 used too when present.
 """
 
+import hashlib
 import json
 import math
 import subprocess
@@ -22,9 +23,16 @@ from deepc_ros.core import artifact as art
 from deepc_ros.core.channels import JOINT_NAMES
 from deepc_ros.core.deepc import DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
+from deepc_ros.core.kinematics import (
+    forward_kinematics,
+    inverse_kinematics_2dof,
+    jacobian,
+    nominal_pose,
+)
 from deepc_ros.core.reference import CircleReference
 from deepc_ros.core.resample import (
     ResampleError,
+    Series,
     Window,
     align_window,
     check_span,
@@ -632,3 +640,229 @@ def test_sample_bags_build_and_predict_held_out_data(name, moving, tmp_path):
     _, u, y = align_window(series, 38.0, 58.0, DT, inputs, ("x", "z"))
     errs = _predict(loaded, u, y)
     assert np.median(errs) < 0.05 and np.max(errs) < 0.15
+
+
+# --- core.artifact: the same artifacts as before the move, from series without a bag ------
+def _digest(data):
+    h = hashlib.sha256()
+    for k in ("Up", "Yp", "Uf", "Yf"):
+        h.update(np.ascontiguousarray(getattr(data, k), dtype="<f8").tobytes())
+    return h.hexdigest()[:32]
+
+
+#: Hankel matrices (sha256 of Up, Yp, Uf, Yf) and windows that build_hankel and the pipeline
+#: wrote from bags/m545_2dof before the builder moved into core.artifact (commit d96dea9).
+BEFORE = {
+    "manual": ("5c52fc841d9d9fe95216aad5f3b07d6a", [(5.0, 35.0)]),
+    "auto2": ("6dcbef6b83c2bebba2cf09797727817b", [(29.0, 34.2), (48.0, 53.2)]),
+    "pipeline": ("38ec0f1abbe069722311849b3dfa8d32", [(47.0, 55.95)]),
+    "pipeline_noisy": ("4359b8ea0fe78cafbb9f99e8906decb8", [(45.0, 56.95)]),
+}
+
+
+@pytest.mark.parametrize("case", list(BEFORE))
+def test_artifacts_are_bit_identical_to_before_the_move(case, tmp_path, capsys):
+    """Fixed command lines, and the pipeline's window count chosen by held-out prediction
+    error (raw and smoothed outputs), give the very matrices the old code wrote."""
+    bag = REPO / "bags" / "m545_2dof"
+    circle = ["--ref-center", 5.5, 0.5, "--ref-radius", 0.5, "--ref-period", 20]
+    out = tmp_path / "h.npz"
+    if case == "manual":
+        rc, _, err = _run([bag, "--out", out, "--window", "5:35", "--t-ini", 20], capsys)
+    elif case == "auto2":
+        rc, _, err = _run(
+            [bag, "--out", out, "--auto-windows", 2, *circle, "--no-progress"], capsys
+        )
+    else:  # what pipeline.build asks for: T_ini 10 (20 with noise), 1 or 2 windows
+        ref = CircleReference((5.5, 0.5), 0.5, 20.0, lead_in=3.0)
+        noisy = case == "pipeline_noisy"
+        cfg = art.BuildConfig(
+            t_ini=20 if noisy else 10,
+            reference=ref,
+            auto_windows=(1, 2),
+            smooth_outputs_hz=0.7 if noisy else None,
+        )
+        art.build_result(read_bags([bag]), [bag], cfg).write(out)
+        rc, err = 0, ""
+    assert rc == 0, err
+    data = HankelData.load(out)
+    digest, windows = BEFORE[case]
+    assert [(w["start"], w["stop"]) for w in data.meta["windows"]] == windows
+    assert _digest(data) == digest
+
+
+def test_series_without_a_bag_build_like_the_bag(bags):
+    """ROS-free code builds from core.resample.Series made of arrays: the same artifact as
+    from the bag those arrays were read from."""
+    (read,) = read_bags([bags["good"]])
+    free = {
+        role: Series(role, s.names, s.t, s.values, msgtype=s.msgtype) for role, s in read.items()
+    }
+    assert free["commands"].topic == "joint_velocity_commands" and free["commands"].bag == ""
+    cfg = art.BuildConfig(windows=("2:20",), **SIZES)
+    a = art.build([read], ["rec"], cfg)
+    b = art.build([free], ["rec"], cfg)
+    for k in ("Up", "Yp", "Uf", "Yf"):
+        np.testing.assert_array_equal(getattr(a, k), getattr(b, k))
+    assert a.meta["windows"] == b.meta["windows"]
+
+
+def test_build_config_one_line_errors_and_defaults():
+    cfg = art.BuildConfig()
+    assert (cfg.t_ini, cfg.n, cfg.dt, cfg.hr_y) == (10, 20, 0.05, 2.5)
+    assert cfg.windows is None and cfg.window_counts() == art.DEFAULT_AUTO_WINDOWS
+    assert art.BuildConfig(windows=[":"]).windows == (Window(),)
+    assert art.BuildConfig(auto_windows=(3,)).auto_windows == 3
+    for kwargs, needle in (
+        ({"auto_windows": 0}, "--auto-windows must be >= 1"),
+        ({"auto_windows": 1, "windows": ["1:5"]}, "either --window"),
+        ({"windows": ["abc"]}, "not START:STOP"),
+        ({"t_ini": 0}, "--t-ini and --n"),
+        ({"outputs": ("x", "x")}, "twice"),
+        ({"inputs": ("arm",)}, "unknown input 'arm'"),
+    ):
+        with pytest.raises(art.BuildError, match=needle):
+            art.BuildConfig(**kwargs)
+
+
+def test_window_count_chosen_by_held_out_error_on_the_built_data(monkeypatch):
+    """With candidate counts every count is built and scored on the series the artifact is
+    built from (smoothed when smoothing); the lowest held-out error wins, recorded in meta."""
+    bag = REPO / "bags" / "m545_2dof"
+    (raw,) = read_bags([bag])
+    seen = []
+    orig = art.held_out_error
+
+    def spy(data, series_list, sources):
+        seen.append((data.meta["window_selection"]["k"], series_list[0]))
+        return orig(data, series_list, sources)
+
+    monkeypatch.setattr(art, "held_out_error", spy)
+    cfg = art.BuildConfig(
+        auto_windows=(1, 2),
+        reference=CircleReference((5.5, 0.5), 0.5, 20.0),
+        smooth_outputs_hz=0.7,
+    )
+    data = art.build([raw], [bag], cfg)
+    assert [k for k, _ in seen] == [1, 2]
+    scored = seen[0][1]["shovel_position"].values
+    assert not np.allclose(scored, raw["shovel_position"].values)  # the smoothed outputs
+    counts = data.meta["window_selection"]["counts"]
+    errors = {c["k"]: c["held_out_error"] for c in counts}
+    assert data.meta["window_selection"]["k"] == min(errors, key=errors.get)
+    assert len(data.meta["windows"]) == data.meta["window_selection"]["k"]
+
+
+# --- the defaults size the artifact for the real-time controller ---------------------------
+def test_defaults_choose_windows_for_hr_y_and_say_so(tmp_path, capsys):
+    """No --window: T_ini 10 / N 20 and windows for hr_y 2.5 (not the whole bag), chosen by
+    the recording's own path without a reference and by fitness for one with it."""
+    bag = REPO / "bags" / "m545_2dof"
+    out = tmp_path / "a.npz"
+    rc, stdout, err = _run([bag, "--out", out, "--no-progress"], capsys)
+    assert rc == 0 and err == "", err
+    data = HankelData.load(out)
+    assert (data.t_ini, data.n) == (10, 20) and 2.0 <= data.hr_y <= 3.0
+    assert data.meta["window_selection"]["target"] == "recording"
+    assert "hr_y 2.50" in stdout and "sized for hr_y 2.5" in stdout
+    assert "the recording's own path" in stdout and "held-out prediction error" in stdout
+    rc, stdout, err = _run(
+        [bag, "--out", out, "--ref-center", 5.5, 0.5, "--ref-radius", 0.5, "--no-progress"],
+        capsys,
+    )
+    assert rc == 0 and "chosen by fitness for the reference" in stdout
+    assert 2.0 <= HankelData.load(out).hr_y <= 3.0
+
+
+def test_whole_bag_warns_when_too_large_for_the_controller(tmp_path, capsys):
+    bag = REPO / "bags" / "m545_2dof"
+    out = tmp_path / "a.npz"
+    rc, stdout, err = _run([bag, "--out", out, "--window", ":"], capsys)
+    assert rc == 0 and out.exists()
+    (line,) = err.strip().splitlines()
+    assert line.startswith("build_hankel: warning: hr_y") and "above 4" in line
+    assert HankelData.load(out).hr_y > art.REALTIME_HR_Y and "as given" in stdout
+    rc, _, err = _run([bag, "--out", out, "--window", "5:20"], capsys)  # hr_y 4.5 at T_ini 10
+    assert rc == 0 and "above 4" in err
+    rc, _, err = _run([bag, "--out", out, "--window", "5:15"], capsys)
+    assert rc == 0 and err == ""
+
+
+# --- the coverage verdict --------------------------------------------------------------------
+CENTER, RADIUS = (5.5, 0.5), 0.5
+
+
+def _postures(keep=lambda x, z: True, shovel=0.0):
+    """Joint positions (k, 4) of a 2-DOF arm whose shovel visited a 4 cm grid of points of
+    the annulus 0.3-0.7 m about CENTER (where `keep`), telescope 0.8 m."""
+    xs, zs = np.meshgrid(np.arange(4.7, 6.31, 0.04), np.arange(-0.3, 1.31, 0.04))
+    out = []
+    for x, z in zip(xs.ravel(), zs.ravel(), strict=True):
+        if 0.3 <= math.hypot(x - CENTER[0], z - CENTER[1]) <= 0.7 and keep(x, z):
+            q = inverse_kinematics_2dof(x, z, 0.8, shovel)
+            out.append((q[0], q[1], 0.8, shovel))
+    return np.array(out)
+
+
+def test_coverage_of_a_reference_inside_the_data():
+    ref = CircleReference(CENTER, RADIUS, 20.0)
+    v = art.coverage_of(ref, _postures())
+    assert v.shovel == 1.0 and v.joint == 1.0 and v.both == 1.0 and v.ok
+    assert v.uncovered is None and v.unreachable == 0 and v.warning() is None
+    assert v.points == 400 and v.frozen == (0.8, 0.0) and "ok" in v.describe()
+    assert jacobian(nominal_pose()).shape == (2, 4)
+
+
+def test_coverage_of_a_circle_half_outside_the_data():
+    """Data only left of the centre: half the circle is covered, and the uncovered stretch is
+    the right half as one piece (it wraps around the circle's start at phase 0)."""
+    ref = CircleReference(CENTER, RADIUS, 20.0)
+    v = art.coverage_of(ref, _postures(keep=lambda x, z: x <= CENTER[0] - 0.2))
+    assert 0.4 < v.shovel < 0.6 and abs(v.joint - v.shovel) < 0.05 and not v.ok
+    u = v.uncovered
+    assert 9.0 < u["duration_s"] < 12.0 and u["start_s"] > 10.0  # the run wraps past t = 20 s
+    assert u["from"][0] > CENTER[0] - 0.1 and u["to"][0] > CENTER[0] - 0.1
+    text = v.warning()
+    assert "only" in text and "longest uncovered stretch" in text and "\n" not in text
+
+
+def test_joint_space_sees_a_shovel_frozen_elsewhere():
+    """Data along the circle at shovel 0 rad, tracking with the shovel frozen at -0.5 rad
+    (thesis Fig. 6.5): every point was visited (shovel space), but with other boom and dipper
+    angles than tracking needs there (joint space)."""
+    ref = CircleReference(CENTER, RADIUS, 20.0)
+    q = _postures(keep=lambda x, z: abs(math.hypot(x - CENTER[0], z - CENTER[1]) - 0.5) < 0.1)
+    same = art.coverage_of(ref, q)
+    other = art.coverage_of(ref, q, frozen=(0.8, -0.5))
+    assert same.ok and same.joint == 1.0 and other.shovel == 1.0
+    assert other.joint < 0.6 and not other.ok and "joint space" in other.warning()
+
+
+def test_build_stores_the_verdict_and_the_recorded_postures(tmp_path, capsys):
+    """With a reference: the verdict in the meta, one warning line below the threshold (with
+    what the whole recording covers), the windows' joint positions in the .npz; an artifact
+    without them (as before) still loads and has no verdict."""
+    bag = REPO / "bags" / "m545_2dof"
+    out = tmp_path / "a.npz"
+    circle = ["--ref-center", 5.5, 0.5, "--ref-radius", 0.8, "--ref-period", 20]
+    rc, stdout, err = _run([bag, "--out", out, *circle, "--no-progress"], capsys)
+    assert rc == 0
+    data = HankelData.load(out)
+    cov = data.meta["coverage"]
+    assert cov["ok"] is False and 0 < cov["both"] < art.COVERAGE_THRESHOLD
+    assert cov["recording"]["both"] > cov["both"]
+    (line,) = err.strip().splitlines()
+    assert "warning: only" in line and "the whole recording covers" in line
+    assert "reference coverage" in stdout
+    q = data.recorded["joint_positions"]
+    assert q.shape == (sum(data.window_lengths), 4) and data.recorded["shovel_xz"].shape[1] == 2
+    np.testing.assert_allclose(forward_kinematics(q), data.recorded["shovel_xz"], atol=1e-3)
+    again = art.coverage_for(data, CircleReference((5.5, 0.5), 0.8, 20.0))
+    assert again.both == pytest.approx(cov["both"])
+    # an artifact written without the recorded arrays
+    old = tmp_path / "old.npz"
+    with np.load(out) as z:
+        np.savez(old, **{k: z[k] for k in ("Up", "Yp", "Uf", "Yf", "meta")})
+    loaded = HankelData.load(old)
+    assert loaded.recorded == {} and art.coverage_for(loaded, again) is None
+    np.testing.assert_array_equal(loaded.Up, data.Up)

@@ -528,7 +528,7 @@ class CoverageVerdict:
         """One line: the shares and the verdict."""
         verdict = "ok" if self.ok else "NOT covered"
         rec = ""
-        if self.recording is not None:
+        if self.recording is not None and f"{self.recording['both']:.0%}" != f"{self.both:.0%}":
             rec = f"; the whole recording: {self.recording['both']:.0%}"
         return (
             f"reference coverage {self.both:.0%}: {self._shares()}{rec}; {verdict} "
