@@ -182,3 +182,22 @@ def test_corrupt_and_foreign_files_give_clear_errors(tmp_path):
     np.savez(tampered, **arrays)
     with pytest.raises(ArtifactError, match="inconsistent"):
         HankelData.load(tampered)
+
+
+def test_recorded_arrays_round_trip_and_are_optional(tmp_path):
+    """HankelData.recorded is saved as extra arrays an old reader ignores (it opens the file
+    with its five names), loaded back, carried by with_window, and validated like the rest."""
+    d = _data()
+    q = np.linspace(0.0, 1.0, 40).reshape(10, 4)
+    d.recorded = {"joint_positions": q}
+    path = d.save(tmp_path / "h.npz")
+    with np.load(path, allow_pickle=False) as z:
+        assert set(z.files) == {"Up", "Yp", "Uf", "Yf", "meta", "recorded_joint_positions"}
+    e = HankelData.load(path)
+    np.testing.assert_array_equal(e.recorded["joint_positions"], q)
+    assert e.with_window(np.ones((12, 2)), np.ones((12, 2))).recorded.keys() == {"joint_positions"}
+    assert HankelData.load(_data().save(tmp_path / "plain.npz")).recorded == {}
+    d.recorded = {"joint_positions": np.full((2, 4), np.nan)}
+    bad = d.save(tmp_path / "bad.npz")
+    with pytest.raises(ArtifactError, match="joint_positions is not a finite"):
+        HankelData.load(bad)
