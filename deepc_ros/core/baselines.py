@@ -320,6 +320,7 @@ def arx_mpc_factory(na: int = 2, nb: int = 10):
 
 def pid_factory(telescope_stroke: float, shovel_angle: float, **gains):
     """Build JointPID with the M545's 2-DOF inverse kinematics at the frozen joints."""
+
     def ik(x, z):
         return inverse_kinematics_2dof(x, z, telescope_stroke, shovel_angle)
 
