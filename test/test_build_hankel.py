@@ -765,7 +765,7 @@ def test_defaults_choose_windows_for_hr_y_and_say_so(tmp_path, capsys):
     assert (data.t_ini, data.n) == (10, 20) and 2.0 <= data.hr_y <= 3.0
     assert data.meta["window_selection"]["target"] == "recording"
     assert "hr_y 2.50" in stdout and "sized for hr_y 2.5" in stdout
-    assert "the recording's own path" in stdout and "held-out prediction error" in stdout
+    assert "the recording's own path" in stdout and "predicted the rest of the recording" in stdout
     rc, stdout, err = _run(
         [bag, "--out", out, "--ref-center", 5.5, 0.5, "--ref-radius", 0.5, "--no-progress"],
         capsys,

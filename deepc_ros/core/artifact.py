@@ -883,8 +883,9 @@ def _assemble(aligned, series_list, sources, cfg: BuildConfig, need, ref, select
     if data.hr_y > REALTIME_HR_Y:
         warnings.append(
             f"hr_y {data.hr_y:.1f} ({data.columns} columns) is above {REALTIME_HR_Y:g}: the "
-            f"controller's solves will not keep {1 / cfg.dt:g} Hz on so many columns; leave "
-            f"out --window to choose windows for hr_y {cfg.hr_y:g}, or shorten them"
+            "controller's solves grow with the columns and are likely to miss its "
+            f"{1 / cfg.dt:g} Hz period; leave out --window to choose windows for hr_y "
+            f"{cfg.hr_y:g}, or shorten them"
         )
     coverage = None
     if cfg.reference is not None and recorded:
@@ -913,7 +914,7 @@ def describe_selection(meta: Mapping) -> str:
     sel = meta.get("window_selection") or {}
     windows = meta.get("windows") or []
     if sel.get("mode") != "auto":
-        return f"{len(windows)} window(s) as given (--window)"
+        return f"{len(windows)} as given (--window)"
     target = (
         "the reference"
         if sel.get("target") == "reference"
@@ -929,7 +930,11 @@ def describe_selection(meta: Mapping) -> str:
             else f"{c['k']}: {'failed' if 'error' in c else 'n/a'}"
             for c in counts
         )
-        text += f"; {sel['k']} window(s) had the lowest held-out prediction error ({scored})"
+        options = " or ".join(str(c["k"]) for c in counts)
+        text += (
+            f"; of {options} windows, {sel['k']} predicted the rest of the recording best "
+            f"(held-out N-step error {scored})"
+        )
     return text
 
 
