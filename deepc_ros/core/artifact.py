@@ -146,7 +146,8 @@ class BuildConfig:
             counts = (counts,) if isinstance(counts, int | np.integer) else tuple(counts)
             if not counts or any(int(k) < 1 for k in counts):
                 raise BuildError(f"--auto-windows must be >= 1, got {self.auto_windows}")
-            set_(self, "auto_windows", int(counts[0]) if len(counts) == 1 else counts)
+            counts = tuple(int(k) for k in counts)
+            set_(self, "auto_windows", counts[0] if len(counts) == 1 else counts)
         if not (math.isfinite(self.hr_y) and self.hr_y > 0):
             raise BuildError(f"--hr-y must be > 0, got {self.hr_y}")
 
