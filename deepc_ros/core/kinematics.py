@@ -48,6 +48,8 @@ NOMINAL_SHOVEL = 0.0
 NOMINAL_SHOVEL_XZ = (5.5, 0.5)
 #: A circle (centre [m], radius [m]) well inside the default 2-DOF workspace.
 RECOMMENDED_CIRCLE = ((5.5, 0.5), 0.8)
+#: Margin [rad] a reachable point keeps inside the boom and dipper ranges.
+WORKSPACE_MARGIN = 0.05
 
 
 def _link2(telescope_stroke, shovel_angle):
@@ -101,7 +103,7 @@ def inverse_kinematics_2dof(
 
 
 def reachable_2dof(
-    x, z, telescope_stroke=NOMINAL_TELESCOPE, shovel_angle=NOMINAL_SHOVEL, margin=0.05
+    x, z, telescope_stroke=NOMINAL_TELESCOPE, shovel_angle=NOMINAL_SHOVEL, margin=WORKSPACE_MARGIN
 ):
     """Whether the shovel can reach (x, z) with boom and dipper only (arrays broadcast).
 
@@ -116,6 +118,25 @@ def reachable_2dof(
         dtype=bool,
     ).reshape(xs.shape)
     return bool(out) if out.ndim == 0 else out
+
+
+def workspace_problem(points, margin: float = WORKSPACE_MARGIN) -> str:
+    """'' when every shovel point (k, 2) is reachable by some pose of the arm (boom and dipper
+    inside their ranges by `margin`, telescope and shovel anywhere in theirs), else what
+    leaves the workspace: a coarse check that refuses references the machine cannot reach."""
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    strokes = np.linspace(JOINT_LIMITS[2][0], JOINT_LIMITS[2][1], 7)
+    angles = np.linspace(JOINT_LIMITS[3][0], JOINT_LIMITS[3][1], 13)
+    for x, z in pts:
+        if not (math.isfinite(x) and math.isfinite(z)):
+            return f"has a non-finite point ({x}, {z})"
+        if not any(
+            inverse_kinematics_2dof(x, z, s, a, margin) is not None
+            for s in strokes
+            for a in angles
+        ):
+            return f"leaves the machine's workspace at ({x:.2f}, {z:.2f}) m"
+    return ""
 
 
 def nominal_pose(telescope_stroke=NOMINAL_TELESCOPE, shovel_angle=NOMINAL_SHOVEL) -> np.ndarray:
@@ -154,9 +175,11 @@ __all__ = [
     "RECOMMENDED_CIRCLE",
     "SHOVEL_LENGTH",
     "TELESCOPE_TO_SHOVEL",
+    "WORKSPACE_MARGIN",
     "forward_kinematics",
     "inverse_kinematics_2dof",
     "jacobian",
     "nominal_pose",
     "reachable_2dof",
+    "workspace_problem",
 ]
