@@ -175,10 +175,13 @@ class M545Plant:
 
 def m545_member(dof: int, t_ini: int, n: int, columns: int) -> Member:
     """Hankel data from the sample bag (the first `columns` columns of its window)."""
-    from deepc_ros.tools.build_hankel import build_artifact
+    from deepc_ros.bagio import read_bags
+    from deepc_ros.core.artifact import BuildConfig, build
 
     joints = ("boom", "dipper", "telescope", "shovel")[:dof]
-    full = build_artifact([f"bags/m545_{dof}dof"], None, t_ini=t_ini, n=n, inputs=joints)
+    bag = f"bags/m545_{dof}dof"
+    cfg = BuildConfig(t_ini=t_ini, n=n, inputs=joints, windows=(":",))
+    full = build(read_bags([bag]), [bag], cfg)
     s = slice(0, min(columns, full.columns))
     data = HankelData(
         full.Up[:, s], full.Yp[:, s], full.Uf[:, s], full.Yf[:, s], t_ini, n, full.dt,

@@ -11,6 +11,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from deepc_ros.core import baselines
+from deepc_ros.core.artifact import DEFAULT_AUTO_WINDOWS, BuildConfig, BuildError, build_result
 from deepc_ros.core.hankel import HankelData
 from deepc_ros.experiment import closed_loop
 from deepc_ros.experiment.collect import collect
@@ -21,17 +22,14 @@ from deepc_ros.experiment.scenario import (
     validate,
 )
 
-#: Candidate numbers of Hankel windows; the one with the lowest held-out prediction error is
-#: kept (core.artifact: neither count is right for all data).
-AUTO_WINDOWS = (1, 2)
-
 
 def read_bags(paths) -> tuple[list, list]:
     """(series per bag, source names) of recorded bags, for `run_scenario(bags=...)`."""
-    from deepc_ros.bagio import BagError, read_series
+    from deepc_ros.bagio import BagError
+    from deepc_ros.bagio import read_bags as read
 
     try:
-        return [read_series([p]) for p in paths], [str(p) for p in paths]
+        return read(paths), [str(p) for p in paths]
     except BagError as exc:
         raise ScenarioError(str(exc)) from None
 
@@ -46,7 +44,7 @@ def build_settings(sc: Scenario, values: dict) -> dict:
         "inputs": sc.joints,
         "outputs": ("x", "z"),
         "reference": sc.reference(),
-        "auto_windows": AUTO_WINDOWS,
+        "auto_windows": DEFAULT_AUTO_WINDOWS,
         "smooth_outputs_hz": NOISY_SMOOTH_OUTPUTS_HZ if sc.noise > 0 else None,
     }
     default = builder_horizons()
@@ -58,18 +56,18 @@ def build_settings(sc: Scenario, values: dict) -> dict:
 
 def builder_horizons() -> tuple[int, int]:
     """(T_ini, N) the artifact builder uses by default."""
-    return 10, 20  # TEMPORARY until core.artifact lands: BuildConfig's defaults
+    return BuildConfig.t_ini, BuildConfig.n
 
 
 def build(sc: Scenario, series_list, sources, values: dict, out=None) -> HankelData:
     """The Hankel artifact of the scenario from recorded series (written to `out` if given)."""
     try:
-        data = _build_series(series_list, sources, **build_settings(sc, values))
-    except ValueError as exc:
+        res = build_result(series_list, sources, BuildConfig(**build_settings(sc, values)))
+    except BuildError as exc:
         raise ScenarioError(f"build_hankel: {exc}") from None
     if out is not None:
-        data.save(out)
-    return data
+        res.write(out)
+    return res.data
 
 
 def run_scenario(
@@ -117,27 +115,3 @@ def run_scenario(
                 )
             )  # fmt: skip
     return data, runs
-
-
-def _build_series(series_list, sources, *, auto_windows, smooth_outputs_hz, **common):
-    """TEMPORARY until core.artifact lands: the pipeline's window-count choice."""
-    import math
-
-    from deepc_ros.tools.build_hankel import (
-        build_from_series,
-        roles_needed,
-        smooth_output_series,
-    )
-    from deepc_ros.tools.pipeline import held_out_error
-
-    common["smooth_outputs_hz"] = smooth_outputs_hz
-    held_out = series_list
-    if smooth_outputs_hz is not None:
-        need = roles_needed(common["inputs"], common["outputs"])
-        held_out = smooth_output_series(series_list, sources, need, smooth_outputs_hz)
-    scored = []
-    for c in auto_windows:
-        d = build_from_series(series_list, sources, None, auto_windows=c, **common)
-        scored.append((held_out_error(d, held_out, sources), c))
-    k = min(scored, key=lambda e: (not math.isfinite(e[0]), e[0]))[1]
-    return build_from_series(series_list, sources, None, auto_windows=k, **common)

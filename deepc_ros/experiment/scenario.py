@@ -14,14 +14,20 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from deepc_ros.core.channels import ACTIVE_JOINTS
-from deepc_ros.core.kinematics import JOINT_LIMITS, RECOMMENDED_CIRCLE, inverse_kinematics_2dof
+from deepc_ros.core.kinematics import (
+    JOINT_LIMITS,
+    NOMINAL_SHOVEL,
+    NOMINAL_TELESCOPE,
+    RECOMMENDED_CIRCLE,
+    inverse_kinematics_2dof,
+)
 from deepc_ros.core.reference import CircleReference, TimedPath
 
 #: Margin [rad] the reference keeps inside the boom and dipper ranges (the controller needs
 #: room to correct).
 REACH_MARGIN = 0.05
 #: Frozen telescope stroke [m] and shovel angle [rad] of the 2-DOF arm (the simulator's).
-FROZEN = (0.8, 0.0)
+FROZEN = (NOMINAL_TELESCOPE, NOMINAL_SHOVEL)
 #: Output smoothing of build_hankel (--smooth-outputs, Hz) when the sensors are noisy.
 NOISY_SMOOTH_OUTPUTS_HZ = 0.7
 

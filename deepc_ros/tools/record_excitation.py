@@ -81,7 +81,7 @@ def record_excitation(
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     wall_timeout = wall_timeout if wall_timeout is not None else 120.0 + 10.0 * duration
     # before anything is recorded: a ring out of reach is a ValueError callers retry on with
-    # a smaller ring (pipeline.collect), which must not find a half-written bag at out_dir
+    # a smaller ring (experiment.collect), which must not find a half-written bag at out_dir
     covering = (
         _node_parameters(cover_excitation(cover[0], cover[1], dof)) if cover is not None else {}
     )
