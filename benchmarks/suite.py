@@ -215,6 +215,7 @@ def main(argv=None) -> int:
         metavar="K[,K...]",
         help="candidate Hankel window counts of the build (default: the chain's)",
     )
+    p.add_argument("--hr-y", type=float, default=None, help="output Hankel ratio of the build")
     p.add_argument("--compare", action="store_true", help="also run ARX-MPC and PID")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--out", default=None, help="directory for suite.json/.md/.png")
@@ -232,6 +233,8 @@ def main(argv=None) -> int:
         if args.windows:
             wins = tuple(int(k) for k in args.windows.split(","))
             sc = replace(sc, build={**sc.build, "auto_windows": wins})
+        if args.hr_y:
+            sc = replace(sc, build={**sc.build, "hr_y": args.hr_y})
         jobs.append({"index": i, "scenario": asdict(sc), "values": values,
                      "compare": args.compare})  # fmt: skip
     t0 = time.perf_counter()

@@ -23,7 +23,7 @@
     problem: "quadratic"
     Q: [1000.0]
     R: [1.0]
-    lambda_g: 3.0
+    lambda_g: 5.0
     lambda_y: 100000000.0
     lambda_u: 100.0
     lambda_a: 1.0
@@ -39,7 +39,10 @@
     eps_abs: 0.0001
     eps_rel: 0.0001
     refine_eps: 0.0
-    # --- online data update: the latest closed-loop columns join the artifact's ---
+    # --- data that follow the loop: the artifact's columns nearest to the current trajectory
+    # (build the artifact from the whole recording: build_hankel BAG --window :), plus the
+    # latest closed-loop columns ---
+    online.select: 150
     online.columns: 16
     online.every: 5
     # --- hold of redundant joints (none at 2-DOF) ---

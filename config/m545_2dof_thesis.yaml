@@ -16,3 +16,4 @@
     eps_rel: 0.0001
     refine_eps: 0.00001
     online.columns: 0
+    online.select: 0

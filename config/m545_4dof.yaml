@@ -11,3 +11,4 @@
     lambda_g: 0.5
     R: [1.0, 1.0, 100.0, 100.0]
     hold.joints: ["telescope", "shovel"]
+    online.select: 0

@@ -105,7 +105,6 @@ def controller_params(path, **overrides) -> dict:
         "reference.lead_in": LEAD_IN,
         "u_min": [-U_MAX],
         "u_max": [U_MAX],
-        "lambda_g": 30.0,  # TODO(robustness): the profile's 3.0 diverges on these data
         "use_sim_time": True,
     }
     params.update(overrides)

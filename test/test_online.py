@@ -97,10 +97,48 @@ def test_a_history_break_restarts_the_collection_and_reset_returns_to_the_artifa
 
 def test_bad_settings_are_refused_by_name():
     d, _, _ = _data()
-    with pytest.raises(ValueError, match="online window must be an integer >= t_ini \\+ n = 12"):
+    with pytest.raises(ValueError, match="online window must be 0 or an integer >= t_ini \\+ n"):
         OnlineDeePC(d, _config(), 11, 5)
     with pytest.raises(ValueError, match="online every must be an integer >= 1"):
         OnlineDeePC(d, _config(), 20, 0)
+    with pytest.raises(ValueError, match="online select must be 0 .all. or >= 2"):
+        OnlineDeePC(d, _config(), 0, 5, select=1)
+
+
+def test_nearest_columns_keeps_the_columns_closest_to_the_past_and_the_reference():
+    """The selected columns are exactly the `count` smallest distances of [Yp; Yf] to
+    [y_ini; r], in their recorded order; all columns when count covers them."""
+    from deepc_ros.core.online import nearest_columns
+
+    d, _, _ = _data()
+    rng = np.random.default_rng(0)
+    j = 7
+    y_ini = d.Yp[:, j] + 1e-3 * rng.standard_normal(d.Yp.shape[0])
+    r = d.Yf[:, j].reshape(N, 2)
+    sub = nearest_columns(d, y_ini.reshape(T_INI, 2), r, 10)
+    dist = ((d.Yp - y_ini[:, None]) ** 2).sum(0) + ((d.Yf - r.reshape(-1, 1)) ** 2).sum(0)
+    want = np.sort(np.argsort(dist)[:10])
+    assert j in want and sub.columns == 10
+    np.testing.assert_array_equal(sub.Up, d.Up[:, want])
+    np.testing.assert_array_equal(sub.Yf, d.Yf[:, want])
+    assert nearest_columns(d, y_ini.reshape(T_INI, 2), r, d.columns + 5) is d
+
+
+def test_selecting_rebuilds_on_the_nearest_columns_every_few_calls():
+    """online.select: the first call builds on the selected columns, then every `every` calls
+    anew; the plans are those of DeePC on exactly those columns."""
+    from deepc_ros.core.online import nearest_columns
+
+    d, _, _ = _data()
+    ctrl = OnlineDeePC(d, _config(), 0, 3, select=d.columns // 2)
+    assert ctrl.columns == d.columns // 2  # checked on the first columns at construction
+    calls, sols = _closed_loop(ctrl, 7)
+    assert ctrl.rebuilds == 3  # calls 1, 4, 7
+    assert ctrl.columns == d.columns // 2
+    u_ini, y_ini, r = calls[-1]
+    ref = DeePC(nearest_columns(d, y_ini, r, d.columns // 2), _config()).solve(u_ini, y_ini, r)
+    np.testing.assert_allclose(sols[-1].u, ref.u, atol=1e-9)
+    assert all(s.info["online_columns"] == 0 for s in sols)
 
 
 def test_a_failed_rebuild_keeps_the_previous_data(monkeypatch):

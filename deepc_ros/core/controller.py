@@ -78,9 +78,10 @@ def artifact_facts(data: HankelData) -> dict:
 def build_solver(resolved: Resolved, data: HankelData):
     """The DeePC solver of these settings (OnlineDeePC with an online window)."""
     cfg = DeePCConfig(**resolved.deepc_fields())
-    window = resolved.online_window
-    if window:
-        return OnlineDeePC(data, cfg, window, int(resolved.settings["online.every"]))
+    s = resolved.settings
+    window, select = resolved.online_window, int(s["online.select"])
+    if window or 0 < select < data.columns:
+        return OnlineDeePC(data, cfg, window, int(s["online.every"]), select)
     return DeePC(data, cfg)
 
 

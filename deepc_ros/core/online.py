@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import time
 from collections import deque
+from dataclasses import replace
 
 import numpy as np
 
@@ -38,27 +39,64 @@ def window_problem(window: int, t_ini: int, n: int) -> str | None:
     return None
 
 
-class OnlineDeePC:
-    """`DeePC` (same solve/reset API) whose data grow by the loop's latest `window` samples.
+def nearest_columns(data: HankelData, y_ini, r, count: int) -> HankelData:
+    """The `count` columns of `data` whose output trajectory [Yp; Yf] is nearest (Euclidean)
+    to [y_ini; r], the past and the reference of this call, in their recorded order.
 
-    When `window` contiguous rows have been seen, and then every `every` solves, the
-    controller is rebuilt on ``data.with_window(u, y)`` (the last window's columns stay in
-    use across a history break until the next rebuild); the rebuild time is added to that call's
-    ``solve_time`` and reported in ``info["rebuild_time"]`` (0 otherwise).
-    ``info["online_columns"]`` is the number of appended columns in use. A rebuild that fails
-    (bad data) keeps the controller in use and says why in ``info["online_error"]``.
+    The thesis's trajectory recognition (§5.2.1) used online: a linear predictor built from
+    the recorded stretches near where the arm is and is going fits the nonlinear arm there far
+    better than one built from the whole recording or from one fixed window.
+    """
+    if count >= data.columns:
+        return data
+    d = ((data.Yp - np.reshape(y_ini, (-1, 1))) ** 2).sum(axis=0)
+    d += ((data.Yf - np.reshape(r, (-1, 1))) ** 2).sum(axis=0)
+    keep = np.sort(np.argpartition(d, count - 1)[:count])
+    return replace(
+        data,
+        Up=data.Up[:, keep], Yp=data.Yp[:, keep], Uf=data.Uf[:, keep], Yf=data.Yf[:, keep],
+        window_lengths=(), meta=dict(data.meta), recorded=dict(data.recorded),
+    )  # fmt: skip
+
+
+class OnlineDeePC:
+    """`DeePC` (same solve/reset API) on data that follow the loop: the artifact's columns
+    nearest to the current trajectory (`select`) plus the loop's latest `window` samples.
+
+    With `select` (0: all of the artifact) the controller is rebuilt at the first call and
+    every `every` calls on the `select` columns nearest to [y_ini; r] (`nearest_columns`).
+    When `window` contiguous rows have been seen (0: never), the rebuilds append their Hankel
+    columns too (``with_window``; the last window's columns stay in use across a history break
+    until the next rebuild). The rebuild time is added to that call's ``solve_time`` and
+    reported in ``info["rebuild_time"]`` (0 otherwise); ``info["online_columns"]`` is the
+    number of appended columns in use. A rebuild that fails (bad data) keeps the controller
+    in use and says why in ``info["online_error"]``.
     """
 
-    def __init__(self, data: HankelData, config: DeePCConfig, window: int, every: int):
+    def __init__(
+        self, data: HankelData, config: DeePCConfig, window: int, every: int, select: int = 0
+    ):
         L = data.t_ini + data.n
-        if int(window) != window or window < L:
-            raise ValueError(f"online window must be an integer >= t_ini + n = {L}, got {window}")
+        if int(window) != window or (window and window < L):
+            raise ValueError(
+                f"online window must be 0 or an integer >= t_ini + n = {L}, got {window}"
+            )
         if int(every) != every or every < 1:
             raise ValueError(f"online every must be an integer >= 1, got {every}")
+        if int(select) != select or select < 0 or (0 < select < 2):
+            raise ValueError(f"online select must be 0 (all) or >= 2 columns, got {select}")
         self.data, self.config = data, config
-        self.window, self.every = int(window), int(every)
-        self._base = DeePC(data, config)
+        self.window, self.every, self.select = int(window), int(every), int(select)
+        self._selecting = 0 < self.select < data.columns
+        # selecting: a controller on the first `select` columns checks the settings now (the
+        # whole artifact may be large); the first call rebuilds on the nearest ones
+        first = replace(data, Up=data.Up[:, : self.select], Yp=data.Yp[:, : self.select],
+                        Uf=data.Uf[:, : self.select], Yf=data.Yf[:, : self.select],
+                        window_lengths=())  # fmt: skip
+        self._base = DeePC(first if self._selecting else data, config)
         self._ctrl = self._base
+        self._fresh = self._selecting  # no selection made yet
+        self._appended = 0
         self._u: deque = deque(maxlen=self.window)
         self._y: deque = deque(maxlen=self.window)
         self._since = None  # calls since the last rebuild of this stretch (None: none yet)
@@ -69,7 +107,7 @@ class OnlineDeePC:
 
     @property
     def columns(self) -> int:
-        """Columns of the controller in use (artifact + appended)."""
+        """Columns of the controller in use (selected or artifact, + appended)."""
         return self._ctrl.data.columns
 
     def reset(self):
@@ -78,6 +116,8 @@ class OnlineDeePC:
         self._y.clear()
         self._since = None
         self._ctrl = self._base
+        self._fresh = self._selecting
+        self._appended = 0
         self._base.reset()
 
     def _record(self, u_ini: np.ndarray, y_ini: np.ndarray) -> None:
@@ -102,13 +142,17 @@ class OnlineDeePC:
         rebuild, error = 0.0, ""
         finite = np.all(np.isfinite(u_ini)) and np.all(np.isfinite(y_ini))
         if u_ini.ndim == 2 and y_ini.ndim == 2 and finite:
-            self._record(u_ini, y_ini)
-            full = len(self._u) == self.window
-            if full and (self._since is None or self._since >= self.every):
+            if self.window:
+                self._record(u_ini, y_ini)
+            full = self.window and len(self._u) == self.window
+            due = self._since is None or self._since >= self.every
+            if (full or self._selecting) and due or self._fresh:
                 t0 = time.perf_counter()
                 try:
-                    data = self.data.with_window(np.array(self._u), np.array(self._y))
-                    self._ctrl = DeePC(data, self.config)
+                    self._ctrl, self._appended = self._rebuild(y_ini, r, full), 0
+                    self._fresh = False
+                    if full:
+                        self._appended = self.window - self.data.t_ini - self.data.n + 1
                     self.rebuilds += 1
                 except (ValueError, np.linalg.LinAlgError) as exc:
                     error = f"online update failed, previous data kept: {exc}"
@@ -119,7 +163,15 @@ class OnlineDeePC:
         sol = self._ctrl.solve(u_ini, y_ini, r, u_ref=u_ref)
         sol.solve_time += rebuild
         sol.info["rebuild_time"] = rebuild
-        sol.info["online_columns"] = self._ctrl.data.columns - self.data.columns
+        sol.info["online_columns"] = self._appended
         if error:
             sol.info["online_error"] = error
         return sol
+
+    def _rebuild(self, y_ini, r, full: bool) -> DeePC:
+        data = self.data
+        if self._selecting:
+            data = nearest_columns(data, y_ini, r, self.select)
+        if full:
+            data = data.with_window(np.array(self._u), np.array(self._y))
+        return DeePC(data, self.config)

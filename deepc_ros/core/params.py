@@ -127,6 +127,9 @@ PARAMETERS: tuple[Spec, ...] = (
        "configure", 1e-6, 10.0),
     _S("hold.position", "double_array", "hold pose, one value per hold joint; [] = the pose "
        "at activation"),
+    _S("online.select", "int", "columns of the artifact the problem uses, the ones nearest to "
+       "the current past and reference trajectory, chosen anew at every rebuild (0 = all)",
+       low=0, high=100000),
     _S("online.columns", "int", "online data update: Hankel columns of the latest closed loop "
        "that join the artifact's (0 = off)", low=0, high=100000),
     _S("online.every", "int", "online data update: rebuild every this many ticks", low=1,

@@ -47,6 +47,8 @@ def build_settings(sc: Scenario, values: dict) -> dict:
         "auto_windows": DEFAULT_AUTO_WINDOWS,
         "smooth_outputs_hz": NOISY_SMOOTH_OUTPUTS_HZ if sc.noise > 0 else None,
     }
+    if int(values.get("online.select") or 0):  # the controller picks its columns itself
+        out.update(windows=(":",), auto_windows=None)
     default = builder_horizons()
     for key, d in zip(("t_ini", "n"), default, strict=True):
         out[key] = int(values.get(key) or 0) or d
