@@ -17,7 +17,8 @@ Distribution (all uniform):
 - circles, 4-DOF: the same ranges (the workspace check uses the frozen pose).
 - timed paths (every fifth scenario, 'path'): a digging stroke of 3-4 waypoints 0.3-0.8 m
   apart inside the circle ranges' box, at 0.05-0.1 m/s, ends held for 3 s.
-- collection seed 0-99999; noise eta as given (0 by default), in collection and tracking.
+- collection seed 0-99999; noise eta as given (0 by default), in collection and tracking, or
+  the encoder sensor model (sim.m545.ENCODER_NOISE / ENCODER_STEP) with --encoders.
 Pass: 2-DOF c_prec <= 0.05 m and e_max <= 0.15 m; 4-DOF c_prec <= 0.10 m; a scenario with
 e_max > 0.5 m counts as diverged.
 """
@@ -43,7 +44,7 @@ DIVERGED = 0.5
 PATH_EVERY = 5
 
 
-def draw(stream: str, index: int, dof: int, noise: float = 0.0):
+def draw(stream: str, index: int, dof: int, noise: float = 0.0, encoders: bool = False):
     """Scenario `index` of `stream` (deepc_ros.experiment.scenario.Scenario)."""
     from deepc_ros.experiment.scenario import Scenario, ScenarioError, validate
 
@@ -66,6 +67,7 @@ def draw(stream: str, index: int, dof: int, noise: float = 0.0):
                 noise=noise,
             )
         try:
+            sc = replace(sc, encoders=encoders)
             validate(sc)
             return sc
         except ScenarioError:
@@ -206,7 +208,12 @@ def main(argv=None) -> int:
     p.add_argument("--dof", type=int, choices=(2, 4), default=2)
     p.add_argument("--count", type=int, default=20)
     p.add_argument("--first", type=int, default=0, help="index of the first scenario")
-    p.add_argument("--noise", type=float, default=0.0)
+    p.add_argument("--noise", type=float, default=0.0, help="eta of the noise model (5.9)")
+    p.add_argument(
+        "--encoders",
+        action="store_true",
+        help="the machine's sensors: joint encoder noise and quantization",
+    )
     p.add_argument("--profile", default=None, help="controller profile (default per DOF)")
     p.add_argument("--param", action="append", default=[], metavar="NAME=VALUE")
     p.add_argument(
@@ -227,7 +234,7 @@ def main(argv=None) -> int:
     overrides = parse_assignments(args.param)
     jobs = []
     for i in range(args.first, args.first + args.count):
-        sc = draw(args.stream, i, args.dof, args.noise)
+        sc = draw(args.stream, i, args.dof, args.noise, args.encoders)
         values = controller_values(profile, **sc.controller_overrides(), **overrides)
         sc = replace(sc, profile=profile)
         if args.windows:
@@ -244,7 +251,8 @@ def main(argv=None) -> int:
     s = summary(records, args.dof)
     title = (f"{args.dof}-DOF, stream {args.stream}, profile {profile}"
              + (f" {' '.join(args.param)}" if args.param else "")
-             + (f", noise {args.noise:g}" if args.noise else ""))  # fmt: skip
+             + (f", noise {args.noise:g}" if args.noise else "")
+             + (", encoder sensors" if args.encoders else ""))  # fmt: skip
     print(title)
     print(table(records, args.dof))
     mean = s.get("c_prec_mean", math.nan)

@@ -157,3 +157,24 @@ def test_a_timed_path_is_tracked_as_reference_type_topic(artifact_2dof):
     np.testing.assert_allclose(res.ref[ok][-1], (5.1, 0.6))  # the last pose held
     assert res.metrics["c_prec"] < 0.1, res.metrics
     assert replace(sc, path=None).reference_points().shape == (72, 2)
+
+
+def test_data_that_cannot_serve_the_reference_stop_the_chain_with_one_line(sample_2dof):
+    """A circle far from where the sample bag's data are (coverage 0 %) is refused after the
+    build, before any closed loop runs, naming the coverage."""
+    from deepc_ros.experiment.scenario import ScenarioError
+
+    sc = Scenario(center=(6.5, 1.6), radius=0.3)
+    with pytest.raises(ScenarioError, match="cannot serve this reference: only 0% of the ref"):
+        run_scenario(sc, values(sc), bags=sample_2dof)
+
+
+@pytest.mark.slow
+def test_encoder_sensors_meet_the_2dof_targets(tmp_path):
+    """The machine's sensor model (joint encoder noise and quantization, the shovel point by
+    forward kinematics of the measured joints) on the default circle."""
+    sc = Scenario(duration=20.0, encoders=True)
+    _, (run,) = run_scenario(sc, values(sc), tmp_path)
+    m = run.metrics
+    assert m["c_prec"] <= C_PREC_2DOF and m["e_max"] <= E_MAX_2DOF, m
+    assert m["c_prec_measured"] != m["c_prec"]  # the controller saw the sensors, not the truth

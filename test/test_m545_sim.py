@@ -252,3 +252,24 @@ def test_errors_name_the_problem():
     with pytest.raises(ValueError, match="outside the joint ranges"):
         sim.reset([2.0, 0.0, 0.8, 0.0])
     assert sim.dt == DT and sim.t == 0.0
+
+
+def test_encoder_model_quantizes_the_joints_and_derives_the_shovel_point_from_them():
+    """encoder_noise/encoder_step: measured joints lie on the quantization grid near the true
+    ones, the measured shovel point is the forward kinematics of the measured joints."""
+    from deepc_ros.core.kinematics import forward_kinematics
+    from deepc_ros.sim.m545 import ENCODER_NOISE, ENCODER_STEP, M545Sim
+
+    sim = M545Sim({"dof": 2, "encoder_noise": ENCODER_NOISE, "encoder_step": ENCODER_STEP})
+    sim.reset()
+    errors = []
+    for _ in range(100):
+        m = sim.step(np.array([0.05, -0.05, 0.0, 0.0]))
+        steps = m.joint_positions / np.asarray(ENCODER_STEP)
+        np.testing.assert_allclose(steps, np.round(steps), atol=1e-6)
+        np.testing.assert_allclose(m.shovel_xz, forward_kinematics(m.joint_positions))
+        errors.append(m.joint_positions - m.true_joint_positions)
+    e = np.array(errors)[:, :2]
+    assert 2e-4 < e.std() < 1e-3 and np.abs(e).max() < 5 * ENCODER_NOISE[0] + ENCODER_STEP[0]
+    with pytest.raises(ValueError, match="encoder_noise"):
+        M545Sim({"encoder_noise": (-1.0, 0.0, 0.0, 0.0)})

@@ -74,9 +74,13 @@ DEFAULT_AUTO_WINDOWS = (1, 2)
 #: on every tick at 20 Hz).
 REALTIME_HR_Y = 4.0
 #: Share of the reference that must lie inside the data's coverage (shovel and joint space)
-#: for the verdict to be ok. Provisional: chosen as "nearly all of it" before a calibration on
-#: the scenario suite (which reference coverage still tracks within the targets) sets it.
+#: for the verdict to be ok (below: a warning). Calibrated on circles shifted away from their
+#: data (benchmarks/coverage_calibration.py, docs/results): every run at >= 0.9 met the 2-DOF
+#: targets, below it some did not.
 COVERAGE_THRESHOLD = 0.9
+#: Below this share the data cannot serve the reference: the demo and the suite stop with one
+#: line (the lowest coverage at which a calibration run still met the targets was 0.24).
+COVERAGE_STOP = 0.2
 
 
 class BuildError(ValueError):

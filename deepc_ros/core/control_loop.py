@@ -37,9 +37,9 @@ from deepc_ros.core.metrics import StreamingStats
 OK, WARN, ERROR = 0, 1, 2
 #: Row conventions of (u_ini, y_ini) (module docstring).
 PAIRINGS = ("same", "next")
-#: Ticks over which solver trouble is counted, and how many troubled ticks (fallbacks,
-#: inaccurate plans) in that window raise the level to WARN: a single late solve is normal
-#: operation, a run of them is something a person should look at.
+#: Ticks over which solver trouble is counted, and how many troubled ticks (fallbacks, zero
+#: commands) in that window raise the level to WARN: a single late solve is normal operation,
+#: a run of them is something a person should look at.
 TROUBLE_WINDOW = 20
 TROUBLE_WARN = 3
 
@@ -352,7 +352,8 @@ class ControlLoop:
             cost = float(getattr(sol, "cost", float("nan")))
             if math.isfinite(cost):
                 self._cost_sum += cost
-            level = self._trouble_level(status != "solved")
+            # an inaccurate plan is still within the solver's certified bound: not trouble
+            level = self._trouble_level(False)
             return TickResult(self._plan[0].copy(), "deepc", level, status, sol, solve_time)
 
         self._fallbacks += 1

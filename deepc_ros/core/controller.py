@@ -17,6 +17,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from deepc_ros.core.artifact import coverage_for
 from deepc_ros.core.channels import JOINT_NAMES, JOINT_UNITS, POINT_NAMES
 from deepc_ros.core.control_loop import WARN, ControlLoop, JointHold, LoopConfig
 from deepc_ros.core.deepc import DeePC, DeePCConfig
@@ -144,6 +145,11 @@ class Controller:
         )
         self.loop = ControlLoop(self.solver, self.loop_config)
         self._path: TimedPath | None = None
+        #: how much of the built-in circle the artifact's data cover (None: no circle, or an
+        #: artifact without recorded positions); the node warns when it is not ok
+        self.coverage = None
+        if s["reference.type"] == "circle":
+            self.coverage = coverage_for(data, CircleReference(**resolved.circle()))
         self.start(0.0, 0.0)
 
     # ------------------------------------------------------------------ lifecycle

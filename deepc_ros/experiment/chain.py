@@ -11,7 +11,14 @@ from dataclasses import replace
 from pathlib import Path
 
 from deepc_ros.core import baselines
-from deepc_ros.core.artifact import DEFAULT_AUTO_WINDOWS, BuildConfig, BuildError, build_result
+from deepc_ros.core.artifact import (
+    COVERAGE_STOP,
+    DEFAULT_AUTO_WINDOWS,
+    BuildConfig,
+    BuildError,
+    build_result,
+    coverage_for,
+)
 from deepc_ros.core.hankel import HankelData
 from deepc_ros.experiment import closed_loop
 from deepc_ros.experiment.collect import collect
@@ -89,6 +96,9 @@ def run_scenario(
         series, bag = collect(sc, None if out is None else out / "collect")
         bags = ([series], [str(bag) if bag else "simulation"])
     data = build(sc, bags[0], bags[1], values, None if out is None else out / "hankel.npz")
+    verdict = coverage_for(data, sc.reference(), frozen=sc.frozen(tracking=True))
+    if verdict is not None and verdict.both < COVERAGE_STOP:
+        raise ScenarioError(f"the data cannot serve this reference: {verdict.warning()}")
 
     def step(label):
         return progress(label, sc.duration) if progress else None

@@ -22,6 +22,7 @@ from deepc_ros.core.kinematics import (
     inverse_kinematics_2dof,
 )
 from deepc_ros.core.reference import CircleReference, TimedPath
+from deepc_ros.sim.m545 import ENCODER_NOISE, ENCODER_STEP
 
 #: Margin [rad] the reference keeps inside the boom and dipper ranges (the controller needs
 #: room to correct).
@@ -49,6 +50,9 @@ class Scenario:
     duration: float = 30.0  #: closed-loop tracking [s]
     lead_in: float = 3.0  #: seconds to blend from rest onto the circle
     noise: float = 0.0  #: eta of (5.9) in collection and tracking
+    #: the machine's sensor model instead of (5.9): joint encoders (sim.m545.ENCODER_NOISE,
+    #: ENCODER_STEP), the shovel point by forward kinematics of the measured joints
+    encoders: bool = False
     seed: int = 0  #: collection seed (the tracking noise uses seed + 1000)
     collect_duration: float = 60.0  #: excitation [s]
     #: frozen shovel angle / telescope stroke during tracking in 2-DOF (None: as in the data)
@@ -113,6 +117,8 @@ class Scenario:
         tel, sho = self.frozen(tracking)
         out = {"dof": self.dof, "telescope_stroke": tel, "shovel_angle": sho,
                "noise_eta": float(self.noise)}  # fmt: skip
+        if self.encoders:
+            out.update(encoder_noise=ENCODER_NOISE, encoder_step=ENCODER_STEP)
         if tracking:
             out["initial_pose"] = tuple(self.start_pose())
         return out
@@ -158,6 +164,8 @@ def validate(sc: Scenario) -> None:
             raise ScenarioError(f"--{name.replace('_', '-')} must be > 0, got {v}")
     if not (math.isfinite(sc.noise) and 0 <= sc.noise < 0.5):
         raise ScenarioError(f"--noise must be in [0, 0.5), got {sc.noise}")
+    if sc.encoders and sc.noise:
+        raise ScenarioError("choose either --noise (5.9) or the encoder model, not both")
     c = np.asarray(sc.center, dtype=float)
     if c.shape != (2,) or not np.all(np.isfinite(c)):
         raise ScenarioError(f"--center needs two finite numbers X Z, got {sc.center}")

@@ -123,6 +123,10 @@ class DeePCController(Node):
             f"reference {settings['reference.type']}"
             + (f", online update of the last {online} samples" if online else "")
         )
+        if controller.coverage is not None:
+            warning = controller.coverage.warning()
+            if warning:
+                self.get_logger().warning(f"the artifact may not serve the reference: {warning}")
         if getattr(controller.solver, "adaptive_rho", True) is False:
             self.get_logger().warning(
                 f"OSQP refactorization took {controller.solver.refactor_time * 1e3:.1f} ms, "

@@ -104,6 +104,11 @@ class M545Params:
     force_limits: tuple = (2.5e5, 1.5e5, 6.0e4, 4.0e4)  #: [N m, N m, N, N m]
     load_mass: float = 0.0  #: payload in the shovel [kg] (machine rating 3000)
     noise_eta: float = 0.0  #: measurement noise level eta of thesis eq. (5.9)
+    #: joint encoder model instead: white noise std and quantization step per joint
+    #: [rad, rad, m, rad] (0: none); the shovel point is then the forward kinematics of the
+    #: measured joints, as on the machine (see ENCODER_NOISE / ENCODER_STEP)
+    encoder_noise: tuple = (0.0, 0.0, 0.0, 0.0)
+    encoder_step: tuple = (0.0, 0.0, 0.0, 0.0)
     watchdog_timeout: float = 0.25  #: valves close this long after the last command [s]
     link_masses: tuple = (1200.0, 700.0, 400.0, 400.0)  #: boom, dipper, telescope, shovel [kg]
     chassis_mass: float = 9300.0  #: [kg] (machine about 12 t with the arm)
@@ -120,6 +125,8 @@ class M545Params:
         "velocity_limits",
         "force_limits",
         "link_masses",
+        "encoder_noise",
+        "encoder_step",
     )
 
     def __post_init__(self):
@@ -158,6 +165,8 @@ class M545Params:
             "force_limits": min(self.force_limits) > 0,
             "load_mass": self.load_mass >= 0,
             "noise_eta": self.noise_eta >= 0,
+            "encoder_noise": min(self.encoder_noise) >= 0,
+            "encoder_step": min(self.encoder_step) >= 0,
             "watchdog_timeout": self.watchdog_timeout > 0,
             "link_masses": min(self.link_masses) > 0,
             "chassis_mass": self.chassis_mass > 0,
@@ -221,6 +230,21 @@ class M545Measurement:
 
 
 # --- measurement noise -----------------------------------------------------------------------
+#: A sensor set like the machine's, for `encoder_noise` / `encoder_step` (assumed, typical of
+#: the class of sensors, not measured on an M545): absolute rotary encoders of 14 bit on boom,
+#: dipper and shovel (step 2 pi / 2^14 = 0.38 mrad) with 0.5 mrad (0.03 deg) white noise, and
+#: a linear position sensor on the telescope with 0.1 mm steps and 0.5 mm noise. Through the
+#: kinematics that is 2-4 mm at the shovel point (5-6 m reach): far less than (5.9) at
+#: eta = 0.02 (+-0.11 m at x = 5.5 m), which models a poor shovel position estimate.
+ENCODER_NOISE = (5e-4, 5e-4, 5e-4, 5e-4)
+ENCODER_STEP = (2 * math.pi / 2**14, 2 * math.pi / 2**14, 1e-4, 2 * math.pi / 2**14)
+
+
+def encoder_reading(q, sigma, step, w) -> np.ndarray:
+    """Joint positions as encoders read them: q + sigma * w, quantized to `step` (0: none)."""
+    y = np.asarray(q, dtype=float) + np.asarray(sigma, dtype=float) * np.asarray(w)
+    step = np.asarray(step, dtype=float)
+    return np.where(step > 0, np.round(y / np.where(step > 0, step, 1.0)) * step, y)
 
 
 def apply_noise(y, eta: float, w) -> np.ndarray:
@@ -646,6 +670,13 @@ class M545Sim:
         xz = forward_kinematics(q)
         noise = self._rng.standard_normal(6)
         eta = self.params.noise_eta
+        p = self.params
+        if any(p.encoder_noise) or any(p.encoder_step):
+            q_meas = encoder_reading(q, p.encoder_noise, p.encoder_step, noise[:4])
+            xz_meas = forward_kinematics(q_meas)
+        else:
+            q_meas = apply_noise(q, eta, noise[:4]) if eta > 0 else q.copy()
+            xz_meas = apply_noise(xz, eta, noise[4:]) if eta > 0 else xz.copy()
         ch = self._chassis
         ang = ch.angle
         c, s = math.cos(ang), math.sin(ang)
@@ -653,9 +684,9 @@ class M545Sim:
         fx, fz = self._acc[0], self._acc[1] + GRAVITY
         return M545Measurement(
             t=self.t,
-            joint_positions=apply_noise(q, eta, noise[:4]) if eta > 0 else q.copy(),
+            joint_positions=q_meas,
             joint_velocities=np.array(w),
-            shovel_xz=apply_noise(xz, eta, noise[4:]) if eta > 0 else xz.copy(),
+            shovel_xz=xz_meas,
             true_joint_positions=q,
             true_shovel_xz=xz,
             chassis_pitch=-ang,
@@ -671,4 +702,5 @@ __all__ = [
     "M545Params",
     "M545Sim",
     "apply_noise",
+    "encoder_reading",
 ]
