@@ -6,7 +6,7 @@ PY := $(VENV)/bin/python
 STAMP := $(VENV)/.deps-installed
 DEMO_OUT ?= demo_out
 
-# DDS discovery must never leave this machine (DESIGN.md section 8).
+# DDS discovery must never leave this machine (docs/design.md section 11).
 export ROS_AUTOMATIC_DISCOVERY_RANGE := LOCALHOST
 export MPLBACKEND := Agg
 # Small dense problems: one BLAS thread is faster than several fighting for 2 cores.

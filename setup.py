@@ -6,7 +6,7 @@ from setuptools import find_packages, setup
 
 PACKAGE = "deepc_ros"
 
-# The seven executables of DESIGN.md section 5 (contract).
+# The seven executables of docs/design.md section 8 (contract).
 EXECUTABLES = {
     "m545_sim": "deepc_ros.nodes.m545_sim:main",
     "data_collector": "deepc_ros.nodes.data_collector:main",

@@ -202,7 +202,7 @@ def m545_member(dof: int, t_ini: int, n: int, columns: int) -> Member:
 
 # ---------------------------------------------------------------------- baselines
 class CvxpyBaseline:
-    """The same problem (DESIGN.md s. 4, or the quadratic one) in CVXPY with Parameters."""
+    """The same problem (docs/design.md section 5, or the quadratic one) in CVXPY."""
 
     def __init__(self, ctrl: DeePC, solver: str):
         import cvxpy as cp

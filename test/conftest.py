@@ -2,7 +2,7 @@
 
 import os
 
-# Must be set before any rclpy.init() (DESIGN.md section 8).
+# Must be set before any rclpy.init() (docs/design.md section 11).
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 # A distinct domain per test process, so parallel runs (or a developer's running nodes)
 # never see each other's topics. Domains 1..100 are valid for Fast DDS on Linux.

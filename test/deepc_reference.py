@@ -1,4 +1,4 @@
-"""Independent CVXPY formulation of DESIGN.md section 4 (and the quadratic problem), solved by
+"""Independent CVXPY formulation of docs/design.md section 5 (and the quadratic problem), solved by
 Clarabel, as a test oracle that does not need Clarabel to reach any tolerance.
 
 The oracle's point is made exactly feasible (a least-norm correction onto the equality rows

@@ -49,7 +49,7 @@ def test_core_and_sim_never_import_rclpy():
 
 
 def test_executables_are_on_the_venv_path_and_answer_help():
-    """`make` links the seven executables into the venv's bin/ (README, DESIGN.md section 5)."""
+    """`make` links the seven executables into the venv's bin/ (docs/design.md section 8)."""
     bindir = Path(sys.executable).parent
     missing = sorted(e for e in EXECUTABLES if not (bindir / e).exists())
     assert not missing, f"not in {bindir}: {missing}"

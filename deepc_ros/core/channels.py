@@ -6,7 +6,7 @@ from __future__ import annotations
 JOINT_NAMES: tuple[str, ...] = ("boom", "dipper", "telescope", "shovel")
 #: Units of the joint positions; velocities are the same per second.
 JOINT_UNITS: dict[str, str] = {"boom": "rad", "dipper": "rad", "telescope": "m", "shovel": "rad"}
-#: Joint ranges of the M545 arm (DESIGN.md section 7; telescope stroke in m, others in rad).
+#: Joint ranges of the M545 arm (docs/design.md section 10; telescope stroke in m, others in rad).
 JOINT_LIMITS: dict[str, tuple[float, float]] = {
     "boom": (-0.1, 1.28),
     "dipper": (-1.1, 1.0),

@@ -1,6 +1,6 @@
 """Regularized DeePC with the M545 extensions (thesis eqs. 5.1 and 6.3): config, solve, cost.
 
-The problem (DESIGN.md section 4, the contract for ``DeePCSolution.cost``), ``problem =
+The problem (docs/design.md section 5, the contract for ``DeePCSolution.cost``), ``problem =
 'thesis'``::
 
     min  sum_{k=0}^{N-1} ( ||y_k - r_k||^2_Q + ||u_k - u_ref,k||^2_R + lambda_u ||du_k||_inf )
@@ -57,7 +57,7 @@ SOLVERS = ("auto", *BACKENDS)
 
 @dataclass
 class DeePCConfig:
-    """Horizons, weights, bounds and solver settings of DeePC (contract, DESIGN.md s. 3).
+    """Horizons, weights, bounds and solver settings of DeePC (contract, docs/design.md section 5).
 
     Q, R: (p, p)/(m, m) matrices or length-p/m vectors (diagonal) or scalars (times I).
     u_min/u_max, y_min/y_max: scalar or per-channel vectors, physical units; None: no bound.

@@ -6,7 +6,7 @@ rows are the "past" and the last n block rows the "future". Several recorded win
 *mosaic* Hankel matrix: each window has its own Hankel block and the columns are concatenated,
 so no column straddles a gap between windows.
 
-The artifact is one ``.npz`` (DESIGN.md section 6) that loads with ``allow_pickle=False``.
+The artifact is one ``.npz`` (docs/design.md section 7) that loads with ``allow_pickle=False``.
 Beside ``Up, Yp, Uf, Yf`` and ``meta`` it may hold ``recorded_<name>`` arrays
 (`HankelData.recorded`: what the windows recorded besides the Hankel data, e.g. the joint
 positions for a coverage check); readers that do not know them ignore them, and artifacts
@@ -151,7 +151,7 @@ def _as_windows(x, name: str) -> list[np.ndarray]:
 
 @dataclass
 class HankelData:
-    """The DeePC data matrices Up, Yp, Uf, Yf with their metadata (contract, DESIGN.md s. 3)."""
+    """The DeePC data matrices Up, Yp, Uf, Yf with their metadata (docs/design.md s. 7)."""
 
     Up: np.ndarray
     Yp: np.ndarray

@@ -3,7 +3,7 @@
 Reads rosbag2 bags (deepc_ros.bagio.read), builds the artifact as a `BuildConfig` says
 (deepc_ros.core.artifact: windows, alignment, smoothing, selection, PE, fitness, coverage),
 writes the .npz and, on request, a Markdown report with plots, and prints one summary line
-(warnings and errors: one line each on stderr). DESIGN.md sections 3, 6 and 9.
+(warnings and errors: one line each on stderr). docs/design.md sections 5, 7 and 8.
 
 Without --window the windows are chosen so that the data reach --hr-y (2.5): by fitness for
 the reference when one is given, otherwise for the recording's own path, one or two windows
@@ -102,7 +102,7 @@ class _OneLineParser(argparse.ArgumentParser):
 
 
 def make_parser() -> argparse.ArgumentParser:
-    """The command-line interface (DESIGN.md section 9)."""
+    """The command-line interface (docs/design.md section 8)."""
     p = _OneLineParser(
         prog="build_hankel",
         description=(

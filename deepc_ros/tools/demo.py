@@ -1,4 +1,4 @@
-"""`deepc_demo`: the whole chain on the simulator in one process (DESIGN.md section 9).
+"""`deepc_demo`: the whole chain on the simulator in one process (docs/design.md section 8).
 
     deepc_demo [--dof {2,4}] [--center X Z] [--radius R] [--period S] [--duration S]
                [--noise ETA] [--seed N] [--out DIR] [--problem {thesis,quadratic}]
@@ -48,7 +48,7 @@ class _Parser(argparse.ArgumentParser):
 
 
 def make_parser() -> argparse.ArgumentParser:
-    """The command line of DESIGN.md section 9 plus the profile and comparison options."""
+    """The command line of docs/design.md section 8 plus the profile and comparison options."""
     p = _Parser(
         prog=PROG,
         description=__doc__.split("\n")[0].split(": ", 1)[1],

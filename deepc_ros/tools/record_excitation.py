@@ -112,7 +112,7 @@ def record_excitation(
         )
         nodes.append(collector)
         # Subscribe before anything moves, so discovery loses no message.
-        known = {  # the m545_sim interface (DESIGN.md section 5)
+        known = {  # the m545_sim interface (docs/design.md section 8)
             "joint_states": JointState,
             "shovel_position": PointStamped,
             "imu": Imu,
