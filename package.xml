@@ -25,6 +25,7 @@
   <exec_depend>python3-matplotlib</exec_depend>
   <exec_depend>python3-yaml</exec_depend>
   <exec_depend>python3-tqdm</exec_depend>
+  <exec_depend>python3-threadpoolctl</exec_depend>
   <!-- not in rosdep's Debian set: installed with pip (see README, requirements.txt) -->
   <exec_depend>python3-osqp-pip</exec_depend>
   <exec_depend>python3-rosbags-pip</exec_depend>
