@@ -4,6 +4,7 @@ started, deterministic, a feasible point at the deadline, and a clear fallback."
 
 import numpy as np
 import pytest
+import scipy.linalg as sl
 from deepc_reference import assert_matches_reference, two_link_closed_loop
 
 from deepc_ros.core import qp_quadratic
@@ -134,12 +135,41 @@ def test_step_cap_falls_back_to_the_interior_point_method():
     assert sol.status == "solved" and sol.info["quadratic"] == "fell_back"
 
 
-def test_dependent_equality_rows_are_refused():
-    Z = np.vstack([np.eye(3)[:1], np.eye(3)[:1], np.eye(3)])  # two identical equality rows
-    with pytest.raises(ValueError, match="equality rows not independent"):
-        qp_quadratic.QuadraticQP(Z, 2, np.eye(3), -1.0, 1.0, rho_g=1.0)
+def test_dependent_equality_rows_are_solved_when_consistent_and_left_to_the_caller_if_not():
+    """Two identical equality rows: a consistent right-hand side gives the optimum of the
+    problem with one of them, a contradicting one is left to the fallback (None)."""
+    Z = np.array([[1.0, 1.0, 0.0], [1.0, 1.0, 0.0], *np.eye(3)])
+    P, q = 2.0 * np.eye(3), np.array([-4.0, 6.0, -2.0])
+    lo, hi = [-1.0, -np.inf, -np.inf], [1.0, np.inf, np.inf]
+    qp = qp_quadratic.QuadraticQP(Z, 2, P, lo, hi, rho_g=1.0)
+    one = qp_quadratic.QuadraticQP(Z[1:], 1, P, lo, hi, rho_g=1.0)
+    res = qp.solve(QPVectors(q=q, b=np.zeros(0), b0=np.zeros(2)))
+    ref = one.solve(QPVectors(q=q, b=np.zeros(0), b0=np.zeros(1)))
+    assert res.status == ref.status == "solved"
+    np.testing.assert_allclose(res.g, ref.g, atol=1e-12)
+    np.testing.assert_allclose(res.g, [1.0, -1.0, 0.5], atol=1e-12)
+    assert qp.solve(QPVectors(q=q, b=np.zeros(0), b0=np.array([0.0, 1e-3]))) is None
     with pytest.raises(ValueError, match="rho_g > 0"):
         qp_quadratic.QuadraticQP(Z[1:], 1, np.eye(3), -1.0, 1.0, rho_g=0.0)
+
+
+def test_more_past_rows_than_columns_is_solved_by_the_active_set_method():
+    """t_ini m > c (bench_solver's lti3): Up g = u_ini fixes g, the bounded rows cannot move
+    (M = 0); the active-set method still certifies the feasible calls instead of falling
+    back every time, and agrees with the interior point method."""
+    data = _two_link_data(T=T_INI + N + 8)  # 9 columns < t_ini m = 12 rows of Up
+    assert data.columns < data.Up.shape[0]
+    ctrl = DeePC(data, _config())
+    u_ini = (data.Up @ np.linspace(0.0, 0.2, data.columns)).reshape(T_INI, 2)  # in range
+    y_ini = (data.Yp @ np.linspace(0.0, 0.2, data.columns)).reshape(T_INI, 2)
+    sol = ctrl.solve(u_ini, y_ini, _target())
+    assert sol.status == "solved" and sol.info["quadratic"] == "solved"
+    np.testing.assert_allclose(data.Up @ sol.g, u_ini.reshape(-1), atol=1e-9)
+    ipm = DeePC(data, _config(solver="dense")).solve(u_ini, y_ini, _target())
+    np.testing.assert_allclose(sol.u, ipm.u, atol=1e-6)
+    # a past the data cannot produce: not for this method, the IPM decides
+    off = ctrl.solve(u_ini + 0.01, y_ini, _target())
+    assert off.info["quadratic"] == "fell_back"
 
 
 def test_quadratic_qp_on_a_small_problem_by_hand():
@@ -153,3 +183,97 @@ def test_quadratic_qp_on_a_small_problem_by_hand():
     assert res.status == "solved"
     np.testing.assert_allclose(res.g, [1.0, -1.0], atol=1e-12)
     assert res.objective == pytest.approx(1.0 + 4.0 + 2.0)
+
+
+def test_extend_by_columns_matches_a_fresh_build_and_keeps_the_warm_start():
+    """QuadraticQP.extend (the online update's rebuild) gives the problem a fresh build on
+    the appended columns gives: the same certified optimum, with the old active set."""
+    data = _two_link_data()
+    rng = np.random.default_rng(5)
+    u2 = rng.uniform(-UB, UB, size=(40, 2))
+    y2 = np.cumsum(0.05 * u2, axis=0)
+    bigger = data.with_window(u2, y2)
+    base = DeePC(data, _config())
+    fresh = DeePC(bigger, _config())
+    _, calls = _closed_loop(base, steps=25)
+    qa = base.backend.main["fast"]
+    Z = np.vstack([fresh.backend.main["fast"].Ze, fresh.backend.main["fast"].Zf])
+    qa._active[:3] = 1
+    qe = qa.extend(Z[:, data.columns :])
+    assert qe.c == bigger.columns and np.array_equal(qe._active, qa._active)
+    qf = fresh.backend.main["fast"]
+    for u_ini, y_ini, r in calls[::6]:
+        v = fresh.backend.vectors(u_ini, y_ini, r)
+        a, b = qe.solve(v), qf.solve(v)
+        assert a.status == b.status == "solved"
+        np.testing.assert_allclose(bigger.Uf @ a.g, bigger.Uf @ b.g, atol=1e-9)
+        assert abs(a.objective - b.objective) <= 1e-9 * max(1.0, abs(b.objective))
+    dep = qp_quadratic.QuadraticQP(np.vstack([Z[:1], Z]), qa.re + 1, qa.P, -UB, UB, rho_g=0.1)
+    with pytest.raises(ValueError, match="independent equality rows"):
+        dep.extend(Z[:, :3])
+
+
+def _optimum_on_working_set(qp, v):
+    """g of the optimum with qp's last active set held, from the augmented KKT system in
+    (g, w = Z_f g) (no H formed: it is conditioned ~1e13 here), refined with long-double
+    residuals; and whether its multipliers have the right signs (then it is the optimum)."""
+    L = np.longdouble
+    act = qp._active
+    A = np.flatnonzero(act)
+    c, rf, re, k = qp.c, qp.rf, qp.re, A.size
+    n = c + rf
+    Hh = np.zeros((n, n), dtype=L)
+    Hh[:c, :c] = 2 * L(qp.rho_g) * np.eye(c, dtype=L)
+    Hh[c:, c:] = qp.P
+    E = np.zeros((rf + re + k, n), dtype=L)
+    E[:rf, :c], E[:rf, c:] = qp.Zf, -np.eye(rf, dtype=L)
+    E[rf : rf + re, :c], E[rf + re :, :c] = qp.Ze, qp.C[A]
+    K = np.block([[Hh, E.T], [E, np.zeros((E.shape[0],) * 2, dtype=L)]])
+    bnd = np.where(act[A] > 0, qp.hi[A], qp.lo[A])
+    rhs = np.concatenate([np.zeros(c), -v.q, np.zeros(rf), v.b0, bnd]).astype(L)
+    lu = sl.lu_factor(K.astype(float))
+    x = np.zeros(rhs.size, dtype=L)
+    for _ in range(30):
+        x += sl.lu_solve(lu, (rhs - K @ x).astype(float)).astype(L)
+    return x[:c], bool(np.all(act[A] * x[n + rf + re :].astype(float) >= -1e-9))
+
+
+@pytest.mark.skipif(np.finfo(np.longdouble).eps > 1e-18, reason="needs 80-bit long double")
+def test_a_1e8_weight_on_offset_outputs_keeps_the_plan_exact():
+    """lambda_y 1e8 with outputs far from zero (the M545 shovel at x ~ 5.5 m) conditions H at
+    ~1e13; the plan is still within 1e-9 of the optimum computed in extended precision (the
+    gradient formed residual-first; from the explicit H it was ~1e-4 off here)."""
+    data = _two_link_data()
+    off = HankelData(data.Up, data.Yp + 5.0, data.Uf, data.Yf + 5.0, T_INI, N, 0.05)
+    ctrl = DeePC(off, _config(lambda_y=1e8, lambda_g=0.5, Q=[1000.0, 1000.0]))
+    sols, calls = two_link_closed_loop_offset(ctrl)
+    qp = ctrl.backend.main["fast"]
+    for sol, (u_ini, y_ini, r) in list(zip(sols, calls, strict=True))[::5]:
+        assert sol.status == "solved" and sol.info["quadratic"] == "solved"
+        v = ctrl.backend.vectors(u_ini, y_ini, r)
+        res = qp.solve(v)  # the same call again: qp._active is its optimal active set
+        g, optimal = _optimum_on_working_set(qp, v)
+        assert optimal and np.count_nonzero(qp._active)  # some bounds held
+        u_star = (off.Uf.astype(np.longdouble) @ g).astype(float)
+        np.testing.assert_allclose(off.Uf @ res.g, u_star, rtol=0, atol=1e-9)
+
+
+def two_link_closed_loop_offset(ctrl, steps=20):
+    """The two-link step response with every output shifted by +5 (as in the data)."""
+    from deepc_ros.sim.two_link import LinearTwoLink
+
+    plant = LinearTwoLink(0.05)
+    plant.reset()
+    hu, hy = [np.zeros(2)] * T_INI, [np.full(2, 5.0)] * T_INI
+    target = np.tile([5.3, 5.5], (N, 1))
+    sols, calls = [], []
+    for _ in range(steps):
+        y_now = plant.output() + 5.0
+        call = (np.array(hu[-T_INI:]), np.array(hy[-T_INI:]), target)
+        sol = ctrl.solve(*call)
+        sols.append(sol)
+        calls.append(call)
+        hu.append(sol.u[0])
+        hy.append(y_now)
+        plant.step(sol.u[0])
+    return sols, calls

@@ -9,13 +9,25 @@ with H = Z_f' P Z_f + 2 rho_g I positive definite and fixed per controller, and 
 Z_f that carry a finite bound (the input box). Everything that depends on the data only is
 factored once: the equality-reduced inverse W = N (N'H N)^-1 N' (N an orthonormal basis of the
 null space of Z_e, from a QR factorization: Z_e g = b0 then holds to rounding however badly H
-is conditioned) and the bound rows' Schur matrix M = C W C'. A call then costs two matrix-vector
-products plus a primal active-set method (Nocedal & Wright, alg. 16.3) on the bounded rows,
-whose every step is a small solve with a principal submatrix of M, warm-started from the
+is conditioned), the bound rows' Schur matrix M = C W C' and the affine map from the call's
+data (q, b0) to the optimum without bounds. A call then costs a few matrix-vector products
+plus a primal active-set method (Nocedal & Wright, alg. 16.3) on the bounded rows, whose every
+step is a small solve with a principal submatrix of M and works on the bounded rows alone
+(the iterate is g0 - W C' lambda: only lambda and C g are updated), warm-started from the
 previous call's active set shifted by one step. It ends at a point that satisfies every KKT
-condition (checked, including the stationarity residual), so its answer is the optimum, not
-an approximation of it; if it does not end within ``max_steps`` the caller falls back on the
-interior point method of ``qp_dense``.
+condition (checked, including the stationarity residual, after iterative refinement), so its
+answer is the optimum, not an approximation of it; if it does not end within ``max_steps``,
+or the data do not suit it, the caller falls back on the interior point method of
+``qp_dense``.
+
+Dependent equality rows (more past-input rows than columns, Z_e rank deficient) are handled
+by a rank-revealing QR: a call whose b0 is consistent with them is solved, an inconsistent
+one is left to the caller. M may then be singular (bounded rows the null space cannot move);
+a working set whose submatrix of M is singular is left to the caller too.
+
+``extend`` builds the problem of the same rows with more columns from this one's
+factorizations (block Cholesky and rank-k updates, docs/solver.md): the online data update
+appends the loop's latest window to the artifact's columns every few ticks.
 
 Why a separate solver: the exact problem (6.3) with its l1 and inf-norm terms changes
 hundreds of active epigraph rows between control steps, which keeps every exact method above
@@ -33,14 +45,18 @@ import scipy.linalg as sl
 
 from deepc_ros.core.qp_dense import QPResult, QPVectors
 
-#: Smallest eigenvalue of S and M relative to their largest below which the data are taken as
-#: not fit for this method (e.g. inputs not persistently exciting): the caller then uses the
-#: interior point method, which copes with rank deficiency.
+#: Smallest eigenvalue of M relative to its largest, and smallest diagonal of R (QR of Z_e')
+#: relative to its largest, below which they count as singular: M's submatrices are then
+#: checked per working set, Z_e's dependent rows per call.
 MIN_REL_EIG = 1e-12
 #: Relative KKT residual (stationarity, feasibility, multiplier signs) of an accepted point.
 KKT_TOL = 1e-8
-#: Iterative refinement steps on the final active set's KKT system before the check.
+#: Iterative refinement steps on the final active set's KKT system before the first check,
+#: and at most (more only while the check fails).
 REFINE_STEPS = 2
+REFINE_MAX = 5
+
+_potrf, _potrs, _trtrs = sl.lapack.get_lapack_funcs(("potrf", "potrs", "trtrs"), dtype=float)
 
 
 class QuadraticQP:
@@ -49,13 +65,14 @@ class QuadraticQP:
     Z: (re + rf, c), the first re rows equalities; P: (rf, rf) PSD; lo, hi: (rf,) bounds on w
     (+-inf: none); rho_g > 0. w_shift: optional (rf,) row whose previous active state each row
     inherits at the next call (-1: none), the warm start of a receding horizon.
-    Raises ValueError when H, S or M is not safely positive definite.
+    Raises ValueError when rho_g is not positive.
     """
 
     def __init__(self, Z, re, P, lo, hi, rho_g, w_shift=None):
         Z = np.asarray(Z, dtype=float)
         self.re, self.c = int(re), Z.shape[1]
-        self.Ze, self.Zf = Z[: self.re], Z[self.re :]
+        self.Ze = np.ascontiguousarray(Z[: self.re])
+        self.Zf = np.ascontiguousarray(Z[self.re :])
         self.rf = self.Zf.shape[0]
         self.P = np.asarray(P, dtype=float)
         self.rho_g = float(rho_g)
@@ -65,25 +82,24 @@ class QuadraticQP:
         hi = np.broadcast_to(np.asarray(hi, dtype=float), (self.rf,))
         self.ib = np.flatnonzero(np.isfinite(lo) | np.isfinite(hi))
         self.lo, self.hi = lo[self.ib].copy(), hi[self.ib].copy()
+        self.C = np.ascontiguousarray(self.Zf[self.ib])
         H = self.Zf.T @ self.P @ self.Zf + 2.0 * self.rho_g * np.eye(self.c)
         self.H = 0.5 * (H + H.T)
         # null-space method: Z_e' = [Q1 Q2] [R; 0], so g = Q1 R'^-1 b0 + Q2 z meets Z_e g = b0
         # to rounding whatever the conditioning of H (lambda_y 1e8 makes it ~1e12)
-        Qf, Rf = sl.qr(self.Ze.T, mode="full") if self.re else (np.eye(self.c), None)
-        self.Q1, self.N = Qf[:, : self.re], Qf[:, self.re :]
-        self.R1 = Rf[: self.re] if self.re else np.zeros((0, 0))
-        d = np.abs(np.diag(self.R1))
-        if d.size and not d.min() > MIN_REL_EIG * d.max():
-            raise ValueError("equality rows not independent (Z_e has no full row rank)")
+        self.Pb, self.N, self._dep = _null_space(self.Ze)
         Hr = self.N.T @ self.H @ self.N
-        self.Lr = Lr = sl.cholesky(0.5 * (Hr + Hr.T), lower=True)
-        B = sl.solve_triangular(Lr, self.N.T, lower=True).T  # N Lr^-T: W = B B'
-        self.C = self.Zf[self.ib]
-        CB = self.C @ B
-        self.M = CB @ CB.T
-        self.WC = B @ CB.T  # W C', without forming the c x c W
-        if self.ib.size:
-            _check_pd(self.M, "C W C' (bounded rows not reachable)")
+        self.Lr = _cholesky(0.5 * (Hr + Hr.T))
+        self.B = _trsolve(self.Lr, self.N.T).T  # N Lr^-T: W = B B'
+        self.CB = self.C @ self.B
+        W = self.B @ self.B.T
+        # the optimum without bounds is g0 = G [q; b0] = [0, Pb] [q; b0] - W F [q; b0]
+        self.F = np.hstack([self.Zf.T, self.H @ self.Pb])
+        G = -(W @ self.F)
+        G[:, self.rf :] += self.Pb
+        M = self.CB @ self.CB.T
+        ev = np.linalg.eigvalsh(0.5 * (M + M.T)) if self.ib.size else np.ones(1)
+        self._finish(W, G, M, self.B @ self.CB.T, self.N.T, (ev[0], ev[-1]))
         # warm start over the bounded rows: which previous bounded row each one inherits
         pos = -np.ones(self.rf, dtype=int)
         pos[self.ib] = np.arange(self.ib.size)
@@ -91,11 +107,99 @@ class QuadraticQP:
         src = shift[self.ib]
         self._inherit = np.where(src >= 0, pos[np.clip(src, 0, None)], -1)
         self.max_steps = 4 * self.ib.size + 20
+        self.extendable = self._dep is None
         self.reset()
+
+    def _finish(self, W, G, M, WC, NT, m_eig):
+        """Store the per-call operators (C-ordered for matrix-vector products); m_eig: M's
+        extreme eigenvalues (or a lower and an upper bound of them)."""
+        self.W = np.ascontiguousarray(W)
+        self.G = np.ascontiguousarray(G)
+        self.Kb = self.G[:, self.rf :]  # the b0 part of G: (I - W H) Pb
+        self.M = np.ascontiguousarray(0.5 * (M + M.T))
+        self.WC = np.ascontiguousarray(WC)
+        self.NT = np.ascontiguousarray(NT)
+        self.PbT = np.ascontiguousarray(self.Pb.T)
+        self._mdiag = float(self.M.diagonal().max(initial=0.0))
+        # M positive definite: every working set solvable, and the all-rows hold of the
+        # feasible start; else each working set's submatrix is checked when it is factored
+        self._meig = m_eig
+        self._LM = None
+        self.m_pd = bool(m_eig[0] > MIN_REL_EIG * max(m_eig[1], 0.0))
+        self.extendable = False
 
     def reset(self):
         """Forget the previous active set (cold start)."""
         self._active = np.zeros(self.ib.size, dtype=int)  # +1 upper, -1 lower, 0 free
+
+    # ------------------------------------------------------------------ more columns
+    def extend(self, Zw) -> QuadraticQP:
+        """This problem with the columns Zw (re + rf, k) appended to Z, from this one's
+        factorizations: N gains the k orthonormal columns of [-T; I] (T = Pb Z_e,w; they are
+        orthogonal to [N; 0]), N'H N a block row (block Cholesky), W, M, W C' and the map G
+        a rank-k term. The warm start is this problem's. ValueError when it does not apply
+        (dependent equality rows) or the new block is not positive definite."""
+        if not self.extendable:
+            raise ValueError("extend needs independent equality rows and a problem built from Z")
+        Zw = np.asarray(Zw, dtype=float)
+        k, re, ca = Zw.shape[1], self.re, self.c
+        Zew, Zfw = Zw[:re], Zw[re:]
+        new = object.__new__(QuadraticQP)
+        for name in ("re", "rf", "P", "rho_g", "ib", "lo", "hi", "_inherit", "max_steps"):
+            setattr(new, name, getattr(self, name))
+        new._dep, new.c = None, ca + k
+        new.Ze = np.hstack([self.Ze, Zew])
+        new.Zf = np.hstack([self.Zf, Zfw])
+        new.C = np.ascontiguousarray(new.Zf[self.ib])
+        PZw = self.P @ Zfw
+        Haw = self.Zf.T @ PZw
+        Hww = Zfw.T @ PZw
+        Hww = 0.5 * (Hww + Hww.T) + 2.0 * self.rho_g * np.eye(k)
+        T = self.Pb @ Zew  # Z_e,a T = Z_e,w: [-T; I] spans the new null-space directions
+        Rt = _cholesky(np.eye(k) + T.T @ T)  # lower: N2 = [-T; I] Rt^-T is orthonormal
+        HE_top = Haw - self.H @ T  # H [-T; I], top and bottom blocks
+        HE_bot = Hww - Haw.T @ T
+        X12 = _trsolve(Rt, (self.N.T @ HE_top).T).T  # N1' H N2
+        EHE = HE_bot - T.T @ HE_top
+        X22 = _trsolve(Rt, _trsolve(Rt, EHE).T).T  # N2' H N2
+        L21T = _trsolve(self.Lr, X12)
+        S = X22 - L21T.T @ L21T
+        Ls = _cholesky(0.5 * (S + S.T))
+        N2 = _trsolve(Rt, np.vstack([-T, np.eye(k)]).T).T
+        D = N2.copy()
+        D[:ca] -= self.B @ L21T
+        B2 = _trsolve(Ls, D.T).T  # (N2 - [B L21'; 0]) Ls^-T: the new column block
+        K = new.C @ B2
+        Ba, Bb = B2[:ca], B2[ca:]
+        W = B2 @ B2.T
+        W[:ca, :ca] += self.W
+        BF = Ba.T @ self.F + Bb.T @ np.hstack([Zfw.T, Haw.T @ self.Pb])
+        G = -(B2 @ BF)
+        G[:ca] += self.G
+        WC = B2 @ K.T
+        WC[:ca] += self.WC
+        NT = np.zeros((ca - re + k, new.c))
+        NT[: ca - re, :ca] = self.NT
+        NT[ca - re :] = N2.T
+        new.H = np.empty((new.c, new.c))
+        new.H[:ca, :ca], new.H[:ca, ca:], new.H[ca:, :ca], new.H[ca:, ca:] = (
+            self.H,
+            Haw,
+            Haw.T,
+            Hww,
+        )
+        new.Pb = np.zeros((new.c, re))
+        new.Pb[:ca] = self.Pb
+        # M = M_a + K K': its eigenvalues lie in [lo_a, hi_a + ||K||_F^2]; computed only when
+        # that bound does not show M positive definite
+        M = self.M + K @ K.T
+        m_eig = (self._meig[0], self._meig[1] + float(np.einsum("ij,ij->", K, K)))
+        if not m_eig[0] > MIN_REL_EIG * m_eig[1] and self.ib.size:
+            ev = np.linalg.eigvalsh(0.5 * (M + M.T))
+            m_eig = (ev[0], ev[-1])
+        new._finish(W, G, M, WC, NT, m_eig)
+        new._active = self._active.copy()
+        return new
 
     # ------------------------------------------------------------------ pieces
     def objective(self, g, v: QPVectors) -> float:
@@ -103,128 +207,193 @@ class QuadraticQP:
         w = self.Zf @ g
         return float(0.5 * w @ (self.P @ w) + v.q @ w + v.const + self.rho_g * (g @ g))
 
-    def _equality_optimum(self, qg, b0):
-        """Optimum of the problem without the bounds (linear term qg, Z_e g = b0), by
-        triangular solves: backward stable, unlike a product with the explicit W."""
-        gp = np.zeros(self.c)
-        if self.re:  # the particular solution of Z_e g = b0
-            gp = self.Q1 @ sl.solve_triangular(self.R1, b0, trans="T")
-        z = sl.cho_solve((self.Lr, True), self.N.T @ (self.H @ gp + qg))
-        return gp - self.N @ z
+    def infeasibility(self, g, v: QPVectors) -> float:
+        """Largest violation of Z_e g = b0 and of the bounds (absolute)."""
+        u = self.C @ g
+        over = max(float((u - self.hi).max(initial=0.0)), float((self.lo - u).max(initial=0.0)))
+        return max(_amax(self.Ze @ g - v.b0), over, 0.0)
 
-    def _eqp(self, g0, u0, act):
-        """Optimum with the rows in `act` held at their bounds: (g, u over bounded rows, nu)."""
+    def _factor(self, A):
+        """Cholesky factor of M's submatrix on the rows A, or None when it is singular (a
+        dependent working set: only possible when M itself is not positive definite)."""
+        MA = self.M.take(A, 0).take(A, 1)
+        L, info = _potrf(MA, lower=1, clean=1)
+        if info != 0 or not (L.diagonal().min() ** 2 > MIN_REL_EIG * self._mdiag):
+            return None
+        return L
+
+    def _hold(self, u0, act):
+        """The optimum with the rows in `act` held at their bounds: its multipliers nu (over
+        all bounded rows, zero off the working set), C g, and (rows, Cholesky factor of M's
+        submatrix, bounds) or None when no row is held; (None, None, None) when that
+        submatrix is singular."""
         A = np.flatnonzero(act)
+        if not A.size:
+            return np.zeros(act.size), u0, None
+        L = self._factor(A)
+        if L is None:
+            return None, None, None
+        bnd = np.where(act[A] > 0, self.hi[A], self.lo[A])
         nu = np.zeros(act.size)
-        if A.size:
-            bnd = np.where(act[A] > 0, self.hi[A], self.lo[A])
-            nu[A] = sl.solve(self.M[np.ix_(A, A)], u0[A] - bnd, assume_a="pos")
-            return g0 - self.WC[:, A] @ nu[A], u0 - self.M[:, A] @ nu[A], nu
-        return g0.copy(), u0.copy(), nu
+        nu[A] = _potrs(L, u0[A] - bnd, lower=1)[0]
+        return nu, u0 - self.M @ nu, (A, L, bnd)
 
-    def _feasible_start(self, g0, u0, act):
-        """A feasible point near the warm start's optimum, and the rows it has at a bound."""
-        g, u, _ = self._eqp(g0, u0, act)
-        tol = 1e-12 * (1.0 + np.abs(u).max(initial=0.0))
-        if np.all(u <= self.hi + tol) and np.all(u >= self.lo - tol):
-            return g, u, act
-        # hold every bounded row at the clipped value (M is positive definite: always solvable)
+    def _feasible_start(self, u0, act):
+        """(lambda, C g, rows at a bound, held) of a feasible point g0 - W C' lambda near the
+        warm start's optimum: held is the factor tuple of `_hold` when the point is the
+        optimum of its working set (False otherwise); None if there is none here."""
+        lam, u, fac = self._hold(u0, act)
+        if lam is not None:
+            tol = 1e-12 * (1.0 + np.abs(u).max(initial=0.0))
+            if (u <= self.hi + tol).all() and (u >= self.lo - tol).all():
+                return lam, u, act, (fac,)
+        else:
+            u = u0
+        if not self.m_pd:
+            return None
+        # hold every bounded row at the clipped value (M is positive definite: solvable)
         target = np.clip(u, self.lo, self.hi)
-        nu = sl.solve(self.M, u0 - target, assume_a="pos")
-        g, u = g0 - self.WC @ nu, u0 - self.M @ nu
+        if self._LM is None:  # factored on first use (the warm start usually avoids it)
+            self._LM = _cholesky(self.M)
+        lam = _potrs(self._LM, u0 - target, lower=1)[0]
         act = np.where(target >= self.hi, 1, np.where(target <= self.lo, -1, 0))
-        return g, u, act
+        return lam, u0 - self.M @ lam, act, None
 
     # ------------------------------------------------------------------ driver
     def solve(self, v: QPVectors, time_limit=None, max_iter=None) -> QPResult | None:
         """Solve one instance: the optimum ('solved'), the current feasible point
         ('time_limit': the deadline or `max_iter` active-set steps ran out) or None when the
-        method did not end within its own cap ``max_steps`` (the caller falls back)."""
+        method did not end within its own cap ``max_steps`` or does not apply to this call
+        (the caller falls back)."""
         t0 = time.perf_counter()
         cap = self.max_steps if max_iter is None else min(self.max_steps, int(max_iter))
+        if self._dep is not None and not self._consistent(v.b0):
+            return None  # b0 contradicts the dependent equality rows: infeasible here
         qg = self.Zf.T @ v.q
-        g0 = self._equality_optimum(qg, v.b0)
+        g0 = self.G @ np.concatenate([v.q, v.b0])
         u0 = self.C @ g0
         prev = self._active
         act = np.where(self._inherit >= 0, prev[np.clip(self._inherit, 0, None)], 0)
-        x, ux, act = self._feasible_start(g0, u0, act)
+        start = self._feasible_start(u0, act)
+        if start is None:
+            return None
+        # the iterate is g0 - W C' lam with C g = ux; `held` (a 1-tuple with the factors)
+        # while it is the optimum of the working set `act`, so that it need not be re-solved
+        lam, ux, act, held = start
         scale = 1.0 + np.abs(ux).max(initial=0.0)
+        WC, hi, lo = self.WC, self.hi, self.lo
         steps = 0
         while True:
             if steps >= cap:
                 if cap < self.max_steps:  # the caller's budget, not this method's own cap
-                    return self._result(x, v, "time_limit", steps, act, None)
+                    return self._result(g0 - WC @ lam, v, "time_limit", steps, act, None)
                 return None
             steps += 1
             if time_limit is not None and time.perf_counter() - t0 > time_limit:
-                return self._result(x, v, "time_limit", steps, act, None)
-            g, u, nu = self._eqp(g0, u0, act)
-            pu, pg = u - ux, g - x
-            if np.abs(pu).max(initial=0.0) <= 1e-12 * scale and np.abs(pg).max() <= 1e-12 * (
-                1.0 + np.abs(x).max()
-            ):
+                return self._result(g0 - WC @ lam, v, "time_limit", steps, act, None)
+            if held is not None:
+                nu, u, fac = lam, ux, held[0]
+                g = g0 - WC @ nu if fac is not None else g0
+                pu, stationary = None, True
+            else:
+                nu, u, fac = self._hold(u0, act)
+                if nu is None:
+                    return None
+                pu = u - ux
+                stationary = np.abs(pu).max(initial=0.0) <= 1e-12 * scale
+                if stationary:
+                    x, g = g0 - WC @ lam, g0 - WC @ nu
+                    stationary = np.abs(g - x).max() <= 1e-12 * (1.0 + np.abs(x).max())
+            if stationary:
                 wrong = act * nu  # must be >= 0 on every held row
-                k = int(np.argmin(wrong)) if act.any() else -1
+                k = int(np.argmin(wrong)) if fac is not None else -1
                 if k < 0 or wrong[k] >= -KKT_TOL * (1.0 + np.abs(nu).max()):
-                    return self._certified(g, v, steps, act, nu, qg)
+                    return self._certified(g, v, steps, act, nu, qg, fac)
                 act[k] = 0
+                held = None
                 continue
             alpha, block, side = 1.0, -1, 0
             free = act == 0
             with np.errstate(divide="ignore", invalid="ignore"):
-                up = np.where(free & (pu > 0), (self.hi - ux) / pu, np.inf)
-                dn = np.where(free & (pu < 0), (self.lo - ux) / pu, np.inf)
+                up = np.where(free & (pu > 0), (hi - ux) / pu, np.inf)
+                dn = np.where(free & (pu < 0), (lo - ux) / pu, np.inf)
             for ratios, s in ((up, 1), (dn, -1)):
                 j = int(np.argmin(ratios)) if ratios.size else -1
                 if j >= 0 and ratios[j] < alpha:
                     alpha, block, side = max(float(ratios[j]), 0.0), j, s
-            x, ux = x + alpha * pg, ux + alpha * pu
             if block >= 0:
+                lam = lam + alpha * (nu - lam)
+                ux = ux + alpha * pu
                 act[block] = side
+            else:  # a full step: the iterate is the working set's optimum
+                lam, ux, held = nu, u, (fac,)
 
-    def _certified(self, g, v, steps, act, nu, qg):
-        """Refine the optimum of the final active set (REFINE_STEPS steps of iterative
-        refinement on its KKT system: with lambda_y 1e8 H is conditioned ~1e12), then check
-        every KKT condition; 'solved' if they hold, else None (the caller falls back)."""
-        A = np.flatnonzero(act)
-        CA = self.C[A]
-        bnd = np.where(act[A] > 0, self.hi[A], self.lo[A])
-        for _ in range(REFINE_STEPS):
-            d = self._equality_optimum(self.H @ g + qg + CA.T @ nu[A], v.b0 - self.Ze @ g)
-            if A.size:
-                dnu = sl.solve(self.M[np.ix_(A, A)], CA @ d - (bnd - CA @ g), assume_a="pos")
-                d = d - self.WC[:, A] @ dnu
-                nu[A] += dnu
+    def _consistent(self, b0) -> bool:
+        """Whether b0 satisfies the linear relations of the dependent equality rows."""
+        ind, dep, F = self._dep
+        r = b0[dep] - F @ b0[ind]
+        return _amax(r) <= KKT_TOL * (1.0 + _amax(b0))
+
+    def _certified(self, g, v, steps, act, nu, qg, fac):
+        """Refine the optimum of the final active set by iterative refinement on its KKT
+        system (at least REFINE_STEPS steps, at most REFINE_MAX: with lambda_y 1e8 H is
+        conditioned ~1e13, a step gains 2-3 digits), then check every KKT condition;
+        'solved' if they hold, else None (the caller falls back).
+
+        The gradient H g + q_g is formed as Z_f'(P Z_f g + q) + 2 rho_g g at every step: each
+        penalty's residual is formed before its weight multiplies it, so the rounding of a
+        1e8-weighted term stays in its own stiff directions (with the explicit H, in H g or in
+        an update H d, it spreads over all of them: 1e-7 to 1e-4 on u, docs/solver.md).
+        """
+        C, Ze, b0, q = self.C, self.Ze, v.b0, v.q
+        tol_b0 = 1.0 + _amax(b0)
+        grad = self.Zf.T @ (self.P @ (self.Zf @ g) + q) + (2.0 * self.rho_g) * g
+        Cnu = C.T @ nu if fac is not None else 0.0
+        for k in range(REFINE_MAX + 1):
+            res = grad + Cnu  # must lie in range(Z_e') = the orthogonal complement of N
+            r2 = b0 - Ze @ g
+            if k >= REFINE_STEPS:
+                u = C @ g
+                tol = KKT_TOL * (1.0 + np.abs(u).max(initial=0.0))
+                feas = (u <= self.hi + tol).all() and (u >= self.lo - tol).all()
+                signs = (act * nu >= -KKT_TOL * (1.0 + np.abs(nu).max(initial=0.0))).all()
+                eq = _amax(r2)
+                stat = _amax(self.NT @ res)
+                ref = 1.0 + np.abs(grad - qg).max() + np.abs(qg).max() + _amax(Cnu)
+                if feas and signs and eq <= tol * tol_b0 and stat <= KKT_TOL * ref:
+                    break
+                if k == REFINE_MAX:
+                    return None
+            d = self.Kb @ r2 - self.W @ res
+            if fac is not None:
+                A, L, bnd = fac
+                dnu = np.zeros(nu.size)
+                dnu[A] = _potrs(L, (C @ (g + d))[A] - bnd, lower=1)[0]
+                d -= self.WC @ dnu
+                nu = nu + dnu
+                Cnu = C.T @ nu
             g = g + d
-        u = self.C @ g
-        tol = KKT_TOL * (1.0 + np.abs(u).max(initial=0.0))
-        feas = np.all(u <= self.hi + tol) and np.all(u >= self.lo - tol)
-        signs = np.all(act * nu >= -KKT_TOL * (1.0 + np.abs(nu).max(initial=0.0)))
-        eq = np.abs(self.Ze @ g - v.b0).max(initial=0.0)
-        Hg, Cnu = self.H @ g, self.C.T @ nu
-        res = Hg + qg + Cnu  # must lie in range(Z_e') = range(Q1)
-        mu = -sl.solve_triangular(self.R1, self.Q1.T @ res) if self.re else np.zeros(0)
-        stat = np.abs(self.N.T @ res).max(initial=0.0)
-        ref = 1.0 + np.abs(Hg).max() + np.abs(qg).max() + np.abs(Cnu).max(initial=0.0)
-        ok = feas and signs and eq <= tol * (1.0 + np.abs(v.b0).max(initial=0.0))
-        if not (ok and stat <= KKT_TOL * ref):
-            return None
+            grad = self.Zf.T @ (self.P @ (self.Zf @ g) + q) + (2.0 * self.rho_g) * g
         self._active = act.copy()
+        mu = -(self.PbT @ res)  # Z_e' mu = -res: the multipliers of Z_e g = b0
         # the gap of a KKT point is its complementarity: nu_i (C_i g - bound_i) on held rows
-        obj = self.objective(g, v)
-        gap = float(np.abs(nu[A] * (CA @ g - bnd)).sum()) if A.size else 0.0
+        gap = float(np.abs(nu[fac[0]] * (u[fac[0]] - fac[2])).sum()) if fac else 0.0
+        # 1/2 g'H g + q_g'g + const, with H g = grad - q_g
+        obj = float(0.5 * (g @ grad) + 0.5 * (qg @ g) + v.const)
         viol = max(float((u - self.hi).max(initial=0.0)), float((self.lo - u).max(initial=0.0)))
         cert = dict(
-            pres=max(viol / (1.0 + np.abs(u).max(initial=0.0)), eq / (1.0 + _amax(v.b0))),
+            pres=max(viol / (1.0 + np.abs(u).max(initial=0.0)), eq / tol_b0),
             dres=max(stat / ref, float(np.maximum(-act * nu, 0.0).max(initial=0.0))),
             gap=gap / max(1.0, abs(obj)),
         )
-        return self._result(g, v, "solved", steps, act, mu, gap, cert)
+        res = self._result(g, v, "solved", steps, act, mu, gap, cert, obj)
+        res.info.update(refine_steps=k, infeasibility=max(viol, eq))
+        return res
 
-    def _result(self, g, v, status, steps, act, mu, gap=math.inf, cert=None):
+    def _result(self, g, v, status, steps, act, mu, gap=math.inf, cert=None, obj=None):
         return QPResult(
             g=g,
-            objective=self.objective(g, v),
+            objective=self.objective(g, v) if obj is None else obj,
             status=status,
             iterations=0,
             face_solves=steps,
@@ -235,11 +404,46 @@ class QuadraticQP:
         )
 
 
+def _null_space(Ze):
+    """(Pb, N, dep) of the equality rows: Pb (c, re) with Z_e Pb b0 = b0 for every consistent
+    b0, N an orthonormal basis of the null space of Z_e, and dep None (independent rows) or
+    (independent rows, dependent rows, F) with Z_e[dep] = F Z_e[ind]."""
+    re, c = Ze.shape
+    if not re:
+        return np.zeros((c, 0)), np.eye(c), None
+    if re <= c:
+        Qf, Rf = sl.qr(Ze.T, mode="full")
+        d = np.abs(np.diag(Rf))
+        if d.min() > MIN_REL_EIG * d.max():
+            R1 = Rf[:re]
+            return _trtrs(R1, Qf[:, :re].T, lower=0)[0].T, Qf[:, re:], None
+    # dependent rows: Z_e' Pi = Q [R11 R12; 0 0], rank r, Pi the column pivoting
+    Qf, Rf, piv = sl.qr(Ze.T, mode="full", pivoting=True)
+    d = np.abs(np.diag(Rf))
+    r = int(np.count_nonzero(d > MIN_REL_EIG * d.max())) if d.size and d.max() > 0 else 0
+    R11, R12 = Rf[:r, :r], Rf[:r, r:]
+    Pb = np.zeros((c, re))
+    Pb[:, piv[:r]] = _trtrs(R11, Qf[:, :r].T, lower=0)[0].T if r else 0.0
+    F = _trtrs(R11, R12, lower=0)[0].T if r else np.zeros((re - r, 0))
+    return Pb, Qf[:, r:], (piv[:r], piv[r:], F)
+
+
+def _trsolve(L, X):
+    """L^-1 X for a lower triangular L (LAPACK trtrs; empty sizes allowed)."""
+    if not L.size or not X.size:
+        return np.zeros((L.shape[0], X.shape[1]))
+    return _trtrs(L, X, lower=1)[0]
+
+
+def _cholesky(S):
+    """Lower Cholesky factor of a symmetric positive definite S (ValueError if it is not)."""
+    if not S.size:
+        return np.zeros(S.shape)
+    L, info = _potrf(S, lower=1, clean=1)
+    if info != 0:
+        raise ValueError("matrix not positive definite")
+    return L
+
+
 def _amax(a) -> float:
     return float(np.abs(a).max()) if np.size(a) else 0.0
-
-
-def _check_pd(S, what):
-    ev = np.linalg.eigvalsh(0.5 * (S + S.T))
-    if ev.size and not ev[0] > MIN_REL_EIG * max(ev[-1], 0.0):
-        raise ValueError(f"{what}: not positive definite (eigenvalues {ev[0]:.3g}..{ev[-1]:.3g})")

@@ -46,6 +46,9 @@ class DenseBackend(Backend):
         super().__init__(prob)
         cfg, d = prob.config, prob.data
         self._rates = prob.rate_operators()
+        if self._rates is not None:  # the rows of Du', Da' that u_ini[-1], y_ini[-1] meet
+            self._rates["DuT_last"] = np.ascontiguousarray(self._rates["Du"][: prob.m].T)
+            self._rates["DaT_last"] = np.ascontiguousarray(self._rates["Da"][: prob.p].T)
         rows = np.arange(cfg.t_ini * prob.p)
         none = rows[:0]
         hard = cfg.lambda_y == math.inf
@@ -63,7 +66,15 @@ class DenseBackend(Backend):
     @property
     def qp(self) -> CondensedQP:
         """The condensed form of the problem itself (the soft one when lambda_y is finite)."""
-        return self.main["qp"]
+        return self._qp(self.main)
+
+    @staticmethod
+    def _qp(var: dict) -> CondensedQP:
+        """A variant's CondensedQP, built on first use when its construction was deferred
+        (a variant with an active-set solver needs it only when that one falls back)."""
+        if var["qp"] is None:
+            var["qp"] = CondensedQP(**var["qp_args"])
+        return var["qp"]
 
     @property
     def hard_variant(self) -> dict | None:
@@ -102,12 +113,11 @@ class DenseBackend(Backend):
         m, p, n = prob.m, prob.p, cfg.n
         quad = prob.quadratic
         eq_rows, soft_rows = np.asarray(eq_rows, int), np.asarray(soft_rows, int)
-        eq = [d.Up] + ([d.Yp[eq_rows]] if eq_rows.size else [])
         ny = soft_rows.size  # sigma rows of w (only those that carry a cost)
         nu_, nyf = n * m, n * p
         rf = ny + nu_ + nyf
-        Z = np.vstack(eq + ([d.Yp[soft_rows]] if ny else []) + [d.Uf, d.Yf])
-        re = sum(a.shape[0] for a in eq)
+        Z = self._stack(d, eq_rows, soft_rows)
+        re = Z.shape[0] - rf
         P = np.zeros((rf, rf))
         iu, iy = slice(ny, ny + nu_), slice(ny + nu_, rf)
         P[iu, iu] = np.kron(np.eye(n), 2.0 * prob.R)
@@ -148,23 +158,36 @@ class DenseBackend(Backend):
         lo[iu], hi[iu] = np.tile(prob.u_min, n), np.tile(prob.u_max, n)
         lo[iy], hi[iy] = np.tile(prob.y_min, n), np.tile(prob.y_max, n)
         blocks = [b for b in (slice(0, ny), iu, iy) if b.stop > b.start]
-        qp = CondensedQP(
-            Z,
-            re,
-            P,
-            A,
-            np.concatenate(grp) if grp else np.zeros(0, int),
-            np.concatenate(lam) if lam else np.zeros(0),
-            lo,
-            hi,
-            0.0 if quad else cfg.lambda_g,
+        qp_args = dict(
+            Z=Z,
+            re=re,
+            P=P,
+            A=A,
+            grp=np.concatenate(grp) if grp else np.zeros(0, int),
+            lam=np.concatenate(lam) if lam else np.zeros(0),
+            lo=lo,
+            hi=hi,
+            lam_g=0.0 if quad else cfg.lambda_g,
             blocks=blocks,
             rho_g=cfg.lambda_g if quad else 0.0,
         )
-        fast = self._fast(Z, re, P, lo, hi, qp, (iu, m), (iy, p)) if self.fast_first else None
-        return dict(qp=qp, fast=fast, ny=ny, b_parts=b_parts, eq_rows=eq_rows, soft_rows=soft_rows)
+        var = dict(qp=None, qp_args=qp_args, fast=None, ny=ny, rf=rf, b_parts=b_parts)
+        var.update(eq_rows=eq_rows, soft_rows=soft_rows, rows=((iu, m), (iy, p)))
+        if self.fast_first:
+            var["fast"] = self._fast(var)
+        if var["fast"] is None:
+            self._qp(var)  # the interior point method solves every call: build it now
+        return var
 
-    def _fast(self, Z, re, P, lo, hi, qp, *blocks):
+    @staticmethod
+    def _stack(d, eq_rows, soft_rows) -> np.ndarray:
+        """The rows of a variant: equalities (Up, the held rows of Yp), then w (the soft rows
+        of Yp, Uf, Yf)."""
+        parts = [d.Up] + ([d.Yp[eq_rows]] if eq_rows.size else [])
+        parts += ([d.Yp[soft_rows]] if soft_rows.size else []) + [d.Uf, d.Yf]
+        return np.vstack(parts)
+
+    def _fast(self, var: dict):
         """The all-quadratic active-set solver of a variant, or None (the quadratic back-end
         overrides this)."""
         return None
@@ -175,17 +198,23 @@ class DenseBackend(Backend):
         var = self.main if var is None else var
         m, p, n = prob.m, prob.p, cfg.n
         ny = var["ny"]
-        q = np.zeros(var["qp"].rf)
-        q[ny + n * m :] = -2.0 * (r @ prob.Q).reshape(-1)
-        const = float(np.einsum("ki,ij,kj->", r, prob.Q, r))
+        q = np.zeros(var["rf"])
+        iu, iy = slice(ny, ny + n * m), slice(ny + n * m, None)
+        rQ = r @ prob.Q
+        q[iy] = -2.0 * rQ.reshape(-1)
+        const = float(rQ.reshape(-1) @ r.reshape(-1))
         if u_ref is not None:  # ||u_k - u_ref,k||_R^2
-            q[ny : ny + n * m] = -2.0 * (u_ref @ prob.R).reshape(-1)
-            const += float(np.einsum("ki,ij,kj->", u_ref, prob.R, u_ref))
-        if self._rates is not None:
-            q_u, q_y, c_r = prob.rate_linear(self._rates, u_ini, y_ini)
-            q[ny : ny + n * m] += q_u
-            q[ny + n * m :] += q_y
-            const += c_r
+            uR = u_ref @ prob.R
+            q[iu] = -2.0 * uR.reshape(-1)
+            const += float(uR.reshape(-1) @ u_ref.reshape(-1))
+        if self._rates is not None:  # Problem.rate_linear: only u_ini[-1], y_ini[-1] enter
+            rt = self._rates
+            u_last, y_last = u_ini[-1], y_ini[-1]
+            q[iu] += -2.0 * rt["wu"] * (rt["DuT_last"] @ u_last)
+            const += float(rt["wu"] * (u_last @ u_last))
+            if rt["DaT_last"].shape[1]:  # n >= 2
+                q[iy] += -2.0 * rt["wa"] * (rt["DaT_last"] @ -y_last)
+                const += float(rt["wa"] * (y_last @ y_last))
         if ny and prob.quadratic:  # lambda_y ||Yp_J g - y_J||^2
             y_soft = y_ini.reshape(-1)[var["soft_rows"]]
             q[:ny] = -2.0 * cfg.lambda_y * y_soft
@@ -211,13 +240,16 @@ class DenseBackend(Backend):
     def _solve_variant(self, var: dict, v: QPVectors, budget: Budget) -> QPResult:
         """Solve one variant within the budget: the active-set solver first when the variant
         has one, the interior point method if it did not end (info["quadratic"])."""
-        qp, fast = var["qp"], var["fast"]
+        fast = var["fast"]
         out = None
-        for solver in (fast, qp):
+        for solver in (fast, "ipm"):
             if solver is None:
                 continue
             if budget.exhausted:
-                return out or QPResult(np.zeros(qp.c), math.inf, "time_limit", 0, 0, math.inf)
+                c = self.prob.data.columns
+                return out or QPResult(np.zeros(c), math.inf, "time_limit", 0, 0, math.inf)
+            if solver == "ipm":
+                solver = self._qp(var)
             out = solver.solve(v, time_limit=budget.time_left(), max_iter=budget.left)
             budget.spend(out.iterations + out.face_solves if out is not None else 0)
             if out is not None and out.status != "time_limit":
@@ -274,7 +306,9 @@ class DenseBackend(Backend):
             "face_solves": res.face_solves,
             "gap": res.gap,
             "certificate": res.cert,
-            "infeasibility": var["qp"].infeasibility(g, v),
+            "infeasibility": res.info.get("infeasibility")
+            if "infeasibility" in res.info
+            else (var["fast"] or self._qp(var)).infeasibility(g, v),
             "route": route,
             "shortcut": shortcut,  # 'tried', 'skipped' (PENALTY_RETRY) or 'none' (n/a)
             "budget": "iterations" if budget.left <= 0 else "time",

@@ -5,8 +5,12 @@ condensed problem is a strictly convex QP in g with only the input (and output) 
 active set changes by a few rows per step: ``qp_quadratic.QuadraticQP`` solves it on
 precomputed factorizations, warm-started from the previous step's shifted active set, and
 certifies its answer by a KKT check. When it does not end within its step cap, or the data
-do not suit it (rank deficient), the interior point method of the dense back-end solves the
-call (``info["quadratic"]``: the active-set method's status, or 'fell_back').
+or the call do not suit it, the interior point method of the dense back-end solves the call
+(``info["quadratic"]``: the active-set method's status, or 'fell_back'); that method is built
+on the first fallback, not with the back-end.
+
+``extended`` gives the back-end of the same problem on data with appended columns (the
+online data update) from this one's factorizations, warm-started from a given back-end.
 
 max_iter counts active-set steps plus, after a fallback, interior point iterations and face
 solves of a call.
@@ -14,9 +18,12 @@ solves of a call.
 
 from __future__ import annotations
 
+import copy
+
 import numpy as np
 
 from deepc_ros.core.qp_quadratic import QuadraticQP
+from deepc_ros.core.solvers.base import Problem
 from deepc_ros.core.solvers.dense import DenseBackend
 
 
@@ -27,14 +34,50 @@ class QuadraticBackend(DenseBackend):
     problems = ("quadratic",)
     fast_first = True
 
-    def _fast(self, Z, re, P, lo, hi, qp, *blocks):
-        if qp.na or not qp.rho_g > 0 or qp.use_g:
+    def _fast(self, var):
+        a = var["qp_args"]
+        if a["A"].shape[0] or not a["rho_g"] > 0 or a["lam_g"] > 0:
             return None  # not all-quadratic (lambda_g = 0): the interior point method only
-        rf = P.shape[0]
+        rf = a["P"].shape[0]
         shift = np.arange(rf)  # receding horizon: row k inherits row k + 1's state
-        for blk, width in blocks:
+        for blk, width in var["rows"]:
             shift[blk.start : blk.stop - width] += width
         try:
-            return QuadraticQP(Z, re, P, lo, hi, qp.rho_g, w_shift=shift)
+            return QuadraticQP(a["Z"], a["re"], a["P"], a["lo"], a["hi"], a["rho_g"], shift)
         except ValueError:
-            return None  # data not fit for it (e.g. rank deficient): the IPM copes
+            return None  # data not fit for it: the IPM copes
+
+    def extended(self, prob: Problem, warm: DenseBackend | None = None):
+        """This back-end on `prob`, whose data are this one's plus appended columns, built
+        from this one's factorizations (``QuadraticQP.extend``; the interior point fallback
+        on first use); the active-set warm start taken from `warm` (a back-end of the same
+        problem). None when that does not apply (then build the back-end from scratch)."""
+        var = self.main
+        fast = var["fast"]
+        c0, d = self.prob.data.columns, prob.data
+        if fast is None or not fast.extendable or self._variants is not None:
+            return None
+        if d.columns <= c0:
+            return None
+        Z = self._stack(d, var["eq_rows"], var["soft_rows"])
+        if not np.array_equal(Z[:, :c0], var["qp_args"]["Z"]):
+            return None  # not this back-end's columns plus more
+        try:
+            new_fast = fast.extend(Z[:, c0:])
+        except ValueError:
+            return None
+        new = copy.copy(self)
+        new.prob = prob
+        args = dict(var["qp_args"], Z=Z)
+        new.main = dict(var, qp=None, qp_args=args, fast=new_fast)
+        new.reset()
+        if warm is not None:
+            new.take_warm_start(warm)
+        return new
+
+    def take_warm_start(self, other: DenseBackend) -> None:
+        """Continue from `other`'s active set (a back-end of the same problem on other
+        columns: the bounded rows are the same)."""
+        a, b = self.main["fast"], getattr(other, "main", {}).get("fast")
+        if a is not None and b is not None and a._active.shape == b._active.shape:
+            a._active = b._active.copy()
