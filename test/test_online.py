@@ -105,6 +105,7 @@ def test_bad_settings_are_refused_by_name():
 
 def test_a_failed_rebuild_keeps_the_previous_data(monkeypatch):
     from deepc_ros.core import online
+    from deepc_ros.core.solvers.quadratic import QuadraticBackend
 
     d, _, _ = _data()
     ctrl = OnlineDeePC(d, _config(), 20, 5)
@@ -114,8 +115,39 @@ def test_a_failed_rebuild_keeps_the_previous_data(monkeypatch):
         built.append(data.columns)
         raise ValueError("singular data")
 
+    # neither the update of the artifact's factorizations nor a build from scratch works
+    monkeypatch.setattr(QuadraticBackend, "extended", lambda self, prob, warm=None: None)
     monkeypatch.setattr(online, "DeePC", failing)
     calls, sols = _closed_loop(ctrl, 25)
     assert built and ctrl.rebuilds == 0
     assert all(s.status == "solved" and s.info["online_columns"] == 0 for s in sols)
     assert "singular data" in sols[20 - T_INI].info["online_error"]
+
+
+def test_a_rebuild_updates_the_artifact_factorizations_or_builds_from_scratch(monkeypatch):
+    """The quadratic back-end's rebuild extends the artifact controller's factorizations
+    (its interior point fallback not built until needed); where that does not apply the
+    controller is built from scratch; the plans agree and both continue the active set of
+    the controller they replace."""
+    from deepc_ros.core.solvers.quadratic import QuadraticBackend
+
+    d, _, _ = _data()
+    fast = OnlineDeePC(d, _config(), 20, 5)
+    _, sols = _closed_loop(fast, 40)
+    assert fast.rebuilds > 0 and fast._ctrl is not fast._base
+    main = fast._ctrl.backend.main
+    assert main["qp"] is None and main["fast"].c == fast.columns  # the fallback: not yet
+    assert not main["fast"].extendable  # an extension of the artifact's problem
+    monkeypatch.setattr(QuadraticBackend, "extended", lambda self, prob, warm=None: None)
+    slow = OnlineDeePC(d, _config(), 20, 5)
+    _, again = _closed_loop(slow, 40)
+    assert slow._ctrl.backend.main["fast"].extendable  # built from scratch
+    for a, b in zip(sols, again, strict=True):
+        assert a.status == b.status == "solved"
+        np.testing.assert_allclose(a.u, b.u, atol=1e-9)
+    # the warm start across a rebuild saves active-set steps on the rebuild's own call
+    monkeypatch.setattr(QuadraticBackend, "take_warm_start", lambda self, other: None)
+    _, cold = _closed_loop(OnlineDeePC(d, _config(), 20, 5), 40)
+    rebuilt = [k for k, s in enumerate(sols) if s.info["rebuild_time"] > 0]
+    steps = [sum(x[k].iterations for k in rebuilt) for x in (sols, again, cold)]
+    assert steps[0] == steps[1] < steps[2], steps

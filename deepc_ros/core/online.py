@@ -18,12 +18,14 @@ from the new call's rows, so a window never joins two separate stretches of the 
 
 from __future__ import annotations
 
+import copy
 import time
 from collections import deque
+from dataclasses import replace
 
 import numpy as np
 
-from deepc_ros.core.deepc import DeePC, DeePCConfig, DeePCSolution
+from deepc_ros.core.deepc import DeePC, DeePCConfig, DeePCSolution, blas_limit
 from deepc_ros.core.hankel import HankelData
 
 #: Default of the controller parameter online.every (the pipeline's ONLINE_EVERY).
@@ -62,6 +64,7 @@ class OnlineDeePC:
         self._u: deque = deque(maxlen=self.window)
         self._y: deque = deque(maxlen=self.window)
         self._since = None  # calls since the last rebuild of this stretch (None: none yet)
+        self._last = None  # the last recorded call's (u_ini, y_ini)
         self.rebuilds = 0
 
     def __getattr__(self, name):  # Q, R, u_min, cost_of, ... of the controller in use
@@ -77,23 +80,45 @@ class OnlineDeePC:
         self._u.clear()
         self._y.clear()
         self._since = None
+        self._last = None
         self._ctrl = self._base
         self._base.reset()
 
     def _record(self, u_ini: np.ndarray, y_ini: np.ndarray) -> None:
-        t, tail = u_ini.shape[0], len(self._u) - (u_ini.shape[0] - 1)
-        if tail >= 1:  # the last t - 1 rows seen must be this call's first t - 1
-            prev_u = np.array(list(self._u)[tail:]).reshape(t - 1, u_ini.shape[1])
-            prev_y = np.array(list(self._y)[tail:]).reshape(t - 1, y_ini.shape[1])
-            if np.array_equal(prev_u, u_ini[:-1]) and np.array_equal(prev_y, y_ini[:-1]):
+        last = self._last  # the previous call's rows: the collection's last t rows
+        if last is not None and u_ini.shape == last[0].shape and y_ini.shape == last[1].shape:
+            # this call continues the stretch when its first t - 1 rows are the last t - 1
+            if np.array_equal(last[0][1:], u_ini[:-1]) and np.array_equal(last[1][1:], y_ini[:-1]):
                 self._u.append(u_ini[-1].copy())
                 self._y.append(y_ini[-1].copy())
+                self._last = (u_ini.copy(), y_ini.copy())
                 return
         self._u.clear()
         self._y.clear()
         self._since = None
         self._u.extend(np.array(u_ini, dtype=float))
         self._y.extend(np.array(y_ini, dtype=float))
+        self._last = (u_ini.copy(), y_ini.copy())
+
+    def _rebuild(self, data: HankelData) -> DeePC:
+        """The controller on `data` (the artifact's columns plus the window's), warm-started
+        from the one in use: from the artifact controller's factorizations when its back-end
+        can extend them (``extended``: the quadratic back-end), else built from scratch."""
+        base, prev = self._base, self._ctrl
+        extended = getattr(base.backend, "extended", None)
+        backend = None
+        if extended is not None:
+            with blas_limit(self.config.blas_threads):
+                backend = extended(replace(base.backend.prob, data=data), prev.backend)
+        if backend is None:
+            ctrl = DeePC(data, self.config)
+            warm = getattr(ctrl.backend, "take_warm_start", None)
+            if warm is not None:
+                warm(prev.backend)
+            return ctrl
+        ctrl = copy.copy(base)  # the same configuration and weights, on the new data
+        ctrl.data, ctrl.backend = data, backend
+        return ctrl
 
     def solve(self, u_ini, y_ini, r, u_ref=None) -> DeePCSolution:
         """Record this call's rows, rebuild when due, then solve (DeePC.solve)."""
@@ -108,7 +133,7 @@ class OnlineDeePC:
                 t0 = time.perf_counter()
                 try:
                     data = self.data.with_window(np.array(self._u), np.array(self._y))
-                    self._ctrl = DeePC(data, self.config)
+                    self._ctrl = self._rebuild(data)
                     self.rebuilds += 1
                 except (ValueError, np.linalg.LinAlgError) as exc:
                     error = f"online update failed, previous data kept: {exc}"
