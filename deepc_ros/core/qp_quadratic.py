@@ -99,18 +99,20 @@ class QuadraticQP:
         G[:, self.rf :] += self.Pb
         M = self.CB @ self.CB.T
         ev = np.linalg.eigvalsh(0.5 * (M + M.T)) if self.ib.size else np.ones(1)
-        self._finish(W, G, M, self.B @ self.CB.T, self.N.T, (ev[0], ev[-1]))
+        self._finish(W, G, M, self.B @ self.CB.T, (ev[0], ev[-1]))
         # warm start over the bounded rows: which previous bounded row each one inherits
         pos = -np.ones(self.rf, dtype=int)
         pos[self.ib] = np.arange(self.ib.size)
         shift = np.arange(self.rf) if w_shift is None else np.asarray(w_shift, dtype=int)
         src = shift[self.ib]
         self._inherit = np.where(src >= 0, pos[np.clip(src, 0, None)], -1)
+        self._inherit_src = np.clip(self._inherit, 0, None)
+        self._inherit_ok = (self._inherit >= 0).astype(int)
         self.max_steps = 4 * self.ib.size + 20
         self.extendable = self._dep is None
         self.reset()
 
-    def _finish(self, W, G, M, WC, NT, m_eig):
+    def _finish(self, W, G, M, WC, m_eig):
         """Store the per-call operators (C-ordered for matrix-vector products); m_eig: M's
         extreme eigenvalues (or a lower and an upper bound of them)."""
         self.W = np.ascontiguousarray(W)
@@ -118,7 +120,6 @@ class QuadraticQP:
         self.Kb = self.G[:, self.rf :]  # the b0 part of G: (I - W H) Pb
         self.M = np.ascontiguousarray(0.5 * (M + M.T))
         self.WC = np.ascontiguousarray(WC)
-        self.NT = np.ascontiguousarray(NT)
         self.PbT = np.ascontiguousarray(self.Pb.T)
         self._mdiag = float(self.M.diagonal().max(initial=0.0))
         # M positive definite: every working set solvable, and the all-rows hold of the
@@ -145,7 +146,8 @@ class QuadraticQP:
         k, re, ca = Zw.shape[1], self.re, self.c
         Zew, Zfw = Zw[:re], Zw[re:]
         new = object.__new__(QuadraticQP)
-        for name in ("re", "rf", "P", "rho_g", "ib", "lo", "hi", "_inherit", "max_steps"):
+        names = ("re", "rf", "P", "rho_g", "ib", "lo", "hi", "max_steps")
+        for name in (*names, "_inherit", "_inherit_src", "_inherit_ok"):
             setattr(new, name, getattr(self, name))
         new._dep, new.c = None, ca + k
         new.Ze = np.hstack([self.Ze, Zew])
@@ -165,8 +167,7 @@ class QuadraticQP:
         L21T = _trsolve(self.Lr, X12)
         S = X22 - L21T.T @ L21T
         Ls = _cholesky(0.5 * (S + S.T))
-        N2 = _trsolve(Rt, np.vstack([-T, np.eye(k)]).T).T
-        D = N2.copy()
+        D = _trsolve(Rt, np.vstack([-T, np.eye(k)]).T).T  # N2
         D[:ca] -= self.B @ L21T
         B2 = _trsolve(Ls, D.T).T  # (N2 - [B L21'; 0]) Ls^-T: the new column block
         K = new.C @ B2
@@ -178,16 +179,7 @@ class QuadraticQP:
         G[:ca] += self.G
         WC = B2 @ K.T
         WC[:ca] += self.WC
-        NT = np.zeros((ca - re + k, new.c))
-        NT[: ca - re, :ca] = self.NT
-        NT[ca - re :] = N2.T
-        new.H = np.empty((new.c, new.c))
-        new.H[:ca, :ca], new.H[:ca, ca:], new.H[ca:, :ca], new.H[ca:, ca:] = (
-            self.H,
-            Haw,
-            Haw.T,
-            Hww,
-        )
+        new.H = None  # not needed per call (the gradient is formed from Z_f and P)
         new.Pb = np.zeros((new.c, re))
         new.Pb[:ca] = self.Pb
         # M = M_a + K K': its eigenvalues lie in [lo_a, hi_a + ||K||_F^2]; computed only when
@@ -197,7 +189,7 @@ class QuadraticQP:
         if not m_eig[0] > MIN_REL_EIG * m_eig[1] and self.ib.size:
             ev = np.linalg.eigvalsh(0.5 * (M + M.T))
             m_eig = (ev[0], ev[-1])
-        new._finish(W, G, M, WC, NT, m_eig)
+        new._finish(W, G, M, WC, m_eig)
         new._active = self._active.copy()
         return new
 
@@ -272,8 +264,7 @@ class QuadraticQP:
         qg = self.Zf.T @ v.q
         g0 = self.G @ np.concatenate([v.q, v.b0])
         u0 = self.C @ g0
-        prev = self._active
-        act = np.where(self._inherit >= 0, prev[np.clip(self._inherit, 0, None)], 0)
+        act = self._active[self._inherit_src] * self._inherit_ok
         start = self._feasible_start(u0, act)
         if start is None:
             return None
@@ -345,22 +336,28 @@ class QuadraticQP:
         1e8-weighted term stays in its own stiff directions (with the explicit H, in H g or in
         an update H d, it spreads over all of them: 1e-7 to 1e-4 on u, docs/solver.md).
         """
-        C, Ze, b0, q = self.C, self.Ze, v.b0, v.q
-        tol_b0 = 1.0 + _amax(b0)
-        grad = self.Zf.T @ (self.P @ (self.Zf @ g) + q) + (2.0 * self.rho_g) * g
-        Cnu = C.T @ nu if fac is not None else 0.0
+        C, Ze, b0, q, Zf, P = self.C, self.Ze, v.b0, v.q, self.Zf, self.P
+        tol_b0, two_rho = 1.0 + _amax(b0), 2.0 * self.rho_g
+        grad = Zf.T @ (P @ (Zf @ g) + q)
+        grad += two_rho * g
+        Cnu = C.T @ nu if fac is not None else None
         for k in range(REFINE_MAX + 1):
-            res = grad + Cnu  # must lie in range(Z_e') = the orthogonal complement of N
+            res = grad if Cnu is None else grad + Cnu  # must lie in range(Z_e')
             r2 = b0 - Ze @ g
             if k >= REFINE_STEPS:
                 u = C @ g
-                tol = KKT_TOL * (1.0 + np.abs(u).max(initial=0.0))
-                feas = (u <= self.hi + tol).all() and (u >= self.lo - tol).all()
-                signs = (act * nu >= -KKT_TOL * (1.0 + np.abs(nu).max(initial=0.0))).all()
+                u_max = _amax(u)
+                tol = KKT_TOL * (1.0 + u_max)
+                viol = max(
+                    float((u - self.hi).max(initial=0.0)), float((self.lo - u).max(initial=0.0))
+                )
                 eq = _amax(r2)
-                stat = _amax(self.NT @ res)
-                ref = 1.0 + np.abs(grad - qg).max() + np.abs(qg).max() + _amax(Cnu)
-                if feas and signs and eq <= tol * tol_b0 and stat <= KKT_TOL * ref:
+                mu = -(self.PbT @ res)  # Z_e' mu = -res: the multipliers of Z_e g = b0
+                stat = _amax(res + Ze.T @ mu)  # zero iff res lies in range(Z_e')
+                ref = 1.0 + _amax(grad - qg) + _amax(qg) + (0.0 if Cnu is None else _amax(Cnu))
+                wrong = 0.0 if fac is None else float(np.maximum(-act * nu, 0.0).max())
+                signs = wrong <= KKT_TOL * (1.0 + (0.0 if fac is None else _amax(nu)))
+                if viol <= tol and signs and eq <= tol * tol_b0 and stat <= KKT_TOL * ref:
                     break
                 if k == REFINE_MAX:
                     return None
@@ -373,17 +370,16 @@ class QuadraticQP:
                 nu = nu + dnu
                 Cnu = C.T @ nu
             g = g + d
-            grad = self.Zf.T @ (self.P @ (self.Zf @ g) + q) + (2.0 * self.rho_g) * g
+            grad = Zf.T @ (P @ (Zf @ g) + q)
+            grad += two_rho * g
         self._active = act.copy()
-        mu = -(self.PbT @ res)  # Z_e' mu = -res: the multipliers of Z_e g = b0
         # the gap of a KKT point is its complementarity: nu_i (C_i g - bound_i) on held rows
         gap = float(np.abs(nu[fac[0]] * (u[fac[0]] - fac[2])).sum()) if fac else 0.0
         # 1/2 g'H g + q_g'g + const, with H g = grad - q_g
         obj = float(0.5 * (g @ grad) + 0.5 * (qg @ g) + v.const)
-        viol = max(float((u - self.hi).max(initial=0.0)), float((self.lo - u).max(initial=0.0)))
         cert = dict(
-            pres=max(viol / (1.0 + np.abs(u).max(initial=0.0)), eq / tol_b0),
-            dres=max(stat / ref, float(np.maximum(-act * nu, 0.0).max(initial=0.0))),
+            pres=max(viol / (1.0 + u_max), eq / tol_b0),
+            dres=max(stat / ref, wrong),
             gap=gap / max(1.0, abs(obj)),
         )
         res = self._result(g, v, "solved", steps, act, mu, gap, cert, obj)
