@@ -181,14 +181,35 @@ _THREADS: list = []
 def blas_limit(threads: int):
     """A context that runs BLAS with `threads` threads (0: unchanged), for numpy and scipy.
 
-    One ThreadpoolController per process, created on first use (after scipy's BLAS is
-    loaded by the solver modules), so a call costs a few tens of microseconds.
+    The BLAS libraries are found once per process (threadpoolctl, on first use: after scipy's
+    BLAS is loaded by the solver modules); a call reads their thread counts and sets (and
+    restores) only those that differ, which is cheaper than threadpoolctl's own ``limit``
+    (that re-reads every library's info per call; docs/solver.md).
     """
     if not threads:
         return _Nothing()
     if not _THREADS:
-        _THREADS.append(ThreadpoolController())
-    return _THREADS[0].limit(limits=int(threads), user_api="blas")
+        libs = ThreadpoolController().lib_controllers
+        _THREADS.append([lib for lib in libs if lib.user_api == "blas"])
+    return _BlasLimit(_THREADS[0], int(threads))
+
+
+class _BlasLimit:
+    def __init__(self, libs, threads):
+        self.libs, self.threads, self.old = libs, threads, ()
+
+    def __enter__(self):
+        self.old = [lib.get_num_threads() for lib in self.libs]
+        for lib, n in zip(self.libs, self.old, strict=True):
+            if n != self.threads:
+                lib.set_num_threads(self.threads)
+        return self
+
+    def __exit__(self, *exc):
+        for lib, n in zip(self.libs, self.old, strict=True):
+            if n != self.threads:
+                lib.set_num_threads(n)
+        return False
 
 
 class _Nothing:
