@@ -83,18 +83,24 @@ class QuadraticQP:
         self.ib = np.flatnonzero(np.isfinite(lo) | np.isfinite(hi))
         self.lo, self.hi = lo[self.ib].copy(), hi[self.ib].copy()
         self.C = np.ascontiguousarray(self.Zf[self.ib])
-        H = self.Zf.T @ self.P @ self.Zf + 2.0 * self.rho_g * np.eye(self.c)
-        self.H = 0.5 * (H + H.T)
         # null-space method: Z_e' = [Q1 Q2] [R; 0], so g = Q1 R'^-1 b0 + Q2 z meets Z_e g = b0
-        # to rounding whatever the conditioning of H (lambda_y 1e8 makes it ~1e12)
+        # to rounding whatever the conditioning of H (lambda_y 1e8 makes it ~1e13)
         self.Pb, self.N, self._dep = _null_space(self.Ze)
-        Hr = self.N.T @ self.H @ self.N
-        self.Lr = _cholesky(0.5 * (Hr + Hr.T))
+        # N'H N = (Z_f N)'P (Z_f N) + 2 rho_g I, H = Z_f'P Z_f + 2 rho_g I (which of the
+        # products is formed how was chosen by measured accuracy and refinement steps over the
+        # bench_solver family; docs/solver.md)
+        ZfN, ZfPb = self.Zf @ self.N, self.Zf @ self.Pb
+        Hr = ZfN.T @ (self.P @ ZfN)
+        Hr = 0.5 * (Hr + Hr.T) + 2.0 * self.rho_g * np.eye(Hr.shape[0])
+        self.Lr = _cholesky(Hr)
         self.B = _trsolve(self.Lr, self.N.T).T  # N Lr^-T: W = B B'
         self.CB = self.C @ self.B
         W = self.B @ self.B.T
         # the optimum without bounds is g0 = G [q; b0] = [0, Pb] [q; b0] - W F [q; b0]
-        self.F = np.hstack([self.Zf.T, self.H @ self.Pb])
+        H = self.Zf.T @ self.P @ self.Zf + 2.0 * self.rho_g * np.eye(self.c)
+        HPb = 0.5 * (H + H.T) @ self.Pb
+        self.F = np.hstack([self.Zf.T, HPb])
+        self._ext = (ZfN, ZfPb)  # for extend
         G = -(W @ self.F)
         G[:, self.rf :] += self.Pb
         M = self.CB @ self.CB.T
@@ -153,17 +159,17 @@ class QuadraticQP:
         new.Ze = np.hstack([self.Ze, Zew])
         new.Zf = np.hstack([self.Zf, Zfw])
         new.C = np.ascontiguousarray(new.Zf[self.ib])
-        PZw = self.P @ Zfw
-        Haw = self.Zf.T @ PZw
-        Hww = Zfw.T @ PZw
-        Hww = 0.5 * (Hww + Hww.T) + 2.0 * self.rho_g * np.eye(k)
-        T = self.Pb @ Zew  # Z_e,a T = Z_e,w: [-T; I] spans the new null-space directions
-        Rt = _cholesky(np.eye(k) + T.T @ T)  # lower: N2 = [-T; I] Rt^-T is orthonormal
-        HE_top = Haw - self.H @ T  # H [-T; I], top and bottom blocks
-        HE_bot = Hww - Haw.T @ T
-        X12 = _trsolve(Rt, (self.N.T @ HE_top).T).T  # N1' H N2
-        EHE = HE_bot - T.T @ HE_top
-        X22 = _trsolve(Rt, _trsolve(Rt, EHE).T).T  # N2' H N2
+        # H enters through Z_f E, E = [-T; I] the new null-space directions (Z_f E = Z_f,w -
+        # Z_f,a T, no product with the 1e13-conditioned H is formed and differenced)
+        ZfN, ZfPb = self._ext
+        T = self.Pb @ Zew  # Z_e,a T = Z_e,w
+        Rt = _cholesky(np.eye(k) + T.T @ T)  # lower: N2 = E Rt^-T is orthonormal
+        ZE = Zfw - ZfPb @ Zew
+        PZE = self.P @ ZE
+        X12 = _trsolve(Rt, (ZfN.T @ PZE).T).T  # N1' H N2 (N1' E = 0: no rho term)
+        X22 = _trsolve(Rt, _trsolve(Rt, ZE.T @ PZE).T).T  # N2' H N2 - 2 rho_g I
+        X22 = 0.5 * (X22 + X22.T) + 2.0 * self.rho_g * np.eye(k)
+        Y = Zfw.T @ (self.P @ ZfPb)  # rows of H Pb for the new columns
         L21T = _trsolve(self.Lr, X12)
         S = X22 - L21T.T @ L21T
         Ls = _cholesky(0.5 * (S + S.T))
@@ -174,12 +180,11 @@ class QuadraticQP:
         Ba, Bb = B2[:ca], B2[ca:]
         W = B2 @ B2.T
         W[:ca, :ca] += self.W
-        BF = Ba.T @ self.F + Bb.T @ np.hstack([Zfw.T, Haw.T @ self.Pb])
+        BF = Ba.T @ self.F + Bb.T @ np.hstack([Zfw.T, Y])
         G = -(B2 @ BF)
         G[:ca] += self.G
         WC = B2 @ K.T
         WC[:ca] += self.WC
-        new.H = None  # not needed per call (the gradient is formed from Z_f and P)
         new.Pb = np.zeros((new.c, re))
         new.Pb[:ca] = self.Pb
         # M = M_a + K K': its eigenvalues lie in [lo_a, hi_a + ||K||_F^2]; computed only when
