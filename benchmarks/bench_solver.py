@@ -13,6 +13,7 @@ each to the best certified cost is reported. Times are per solve, in ms.
 Run:  .venv/bin/python benchmarks/bench_solver.py [--members 0,1,...|lti:K|arm|m545_2dof]
       [--steps S] [--baseline-steps B] [--problem thesis|quadratic] [--solver NAME]
       [--blas-threads K] [--osqp-eps E] [--refine-eps E] [--time-limit S] [--seed K]
+      [--accuracy K]
 Prints one Markdown table, one row per member, and a summary line (docs/solver.md).
 """
 
@@ -287,7 +288,9 @@ def closed_loop(member: Member, cfg: DeePCConfig, steps: int):
     recs, inst = [], []
     for k in range(steps):
         call = (np.array(hu[-t:]), np.array(hy[-t:]), member.reference(k))
+        c0 = time.thread_time()
         sol = ctrl.solve(*call)
+        sol.info["cpu_time"] = time.thread_time() - c0  # this thread's CPU: no preemption
         recs.append(sol)
         inst.append(call)
         u0 = sol.u[0] if sol.ok else np.zeros(m)
@@ -295,6 +298,48 @@ def closed_loop(member: Member, cfg: DeePCConfig, steps: int):
         hu.append(u0)
         plant.step(u0)
     return recs, inst, ctrl
+
+
+def plan_error(member: Member, cfg: DeePCConfig, inst, every: int) -> float:
+    """Largest distance of the quadratic back-end's plan to the optimum computed in extended
+    precision (long double residuals, augmented KKT system in (g, w = Z_f g): H is never
+    formed) on the active set the back-end ended with, over every `every`-th call of a
+    replay of the loop; nan when the back-end has no active-set solver or the active set
+    was not optimal there."""
+    if np.finfo(np.longdouble).eps > 1e-18:
+        return math.nan  # no extended precision on this platform
+    import scipy.linalg as sl
+
+    ctrl = DeePC(member.data, cfg)
+    worst = 0.0
+    for k, call in enumerate(inst):
+        sol = ctrl.solve(*call)
+        qp = getattr(ctrl.backend, "main", {}).get("fast")
+        if k % every or qp is None or sol.info.get("quadratic") != "solved":
+            continue
+        v = ctrl.backend.vectors(*ctrl._check_inputs(*call)[:3])
+        Ld, act = np.longdouble, qp._active
+        A = np.flatnonzero(act)
+        c, rf, re = qp.c, qp.rf, qp.re
+        n = c + rf
+        K = np.zeros((n + rf + re + A.size,) * 2, dtype=Ld)
+        K[:c, :c] = 2 * Ld(qp.rho_g) * np.eye(c)
+        K[c:n, c:n] = qp.P
+        E = K[n:, :n]
+        E[:rf, :c], E[:rf, c:] = qp.Zf, -np.eye(rf)
+        E[rf : rf + re, :c], E[rf + re :, :c] = qp.Ze, qp.C[A]
+        K[:n, n:] = E.T
+        bnd = np.where(act[A] > 0, qp.hi[A], qp.lo[A])
+        rhs = np.concatenate([np.zeros(c), -v.q, np.zeros(rf), v.b0, bnd]).astype(Ld)
+        lu = sl.lu_factor(K.astype(float))
+        x = np.zeros(rhs.size, dtype=Ld)
+        for _ in range(30):
+            x += sl.lu_solve(lu, (rhs - K @ x).astype(float)).astype(Ld)
+        if not np.all(act[A] * x[n + rf + re :].astype(float) >= -1e-9):
+            return math.nan
+        u = (member.data.Uf.astype(Ld) @ x[:c]).astype(float).reshape(sol.u.shape)
+        worst = max(worst, float(np.abs(np.clip(u, ctrl.u_min, ctrl.u_max) - sol.u).max()))
+    return worst
 
 
 def pct(times, q):
@@ -317,6 +362,7 @@ def run_member(member: Member, args) -> dict:
     cfg = DeePCConfig(**kw)
     recs, inst, ctrl = closed_loop(member, cfg, args.steps)
     times = [s.solve_time for s in recs[args.warmup :]]
+    cpu = [s.info["cpu_time"] for s in recs[args.warmup :]]
     nb = min(args.baseline_steps, len(inst))
     base = {}
     for solver in ("OSQP", "CLARABEL") if nb else ():
@@ -339,6 +385,8 @@ def run_member(member: Member, args) -> dict:
         desc=member.desc,
         med=pct(times, 50),
         p99=pct(times, 99),
+        cpu_p99=pct(cpu, 99),
+        err=plan_error(member, cfg, inst, args.accuracy) if args.accuracy else math.nan,
         max=pct(times, 100),
         statuses=counts(s.status for s in recs),
         gap=gap([s.cost for s in recs[:nb]]),
@@ -393,6 +441,12 @@ def main(argv=None):
     ap.add_argument("--refine-eps", type=float, default=0.0)
     ap.add_argument("--time-limit", type=float, default=None)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--accuracy",
+        type=int,
+        default=0,
+        help="quadratic back-end: plan error vs extended precision on every K-th step (0: off)",
+    )
     args = ap.parse_args(argv)
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
     print(
@@ -400,19 +454,19 @@ def main(argv=None):
         f"steps {args.steps} (first {args.warmup} not timed), baselines on {args.baseline_steps}"
     )
     print(
-        "| member | instance | ours median / p99 / max ms | statuses | routes | IPM it (med) "
-        "| faces (max) | gap ours | CVXPY+OSQP med / max ms | its statuses | gap | "
-        "CVXPY+Clarabel med ms | gap | x OSQP (median, worst step) |"
+        "| member | instance | ours median / p99 / max ms | CPU p99 ms | statuses | routes "
+        "| IPM it (med) | faces (max) | gap ours | plan error | CVXPY+OSQP med / max ms "
+        "| its statuses | gap | CVXPY+Clarabel med ms | gap | x OSQP (median, worst step) |"
     )
-    print("|" + "---|" * 14)
+    print("|" + "---|" * 16)
     rows = []
     for mem in members(args.members, args.seed):
         row = run_member(mem, args)
         rows.append(row)
         print(
             f"| {row['name']} | {row['desc']} | {row['med']:.1f} / {row['p99']:.1f} / "
-            f"{row['max']:.1f} | {row['statuses']} | {row['routes']} | {row['iters']} | "
-            f"{row['faces']} | {row['gap']:.1e} | "
+            f"{row['max']:.1f} | {row['cpu_p99']:.1f} | {row['statuses']} | {row['routes']} | "
+            f"{row['iters']} | {row['faces']} | {row['gap']:.1e} | {row['err']:.1e} | "
             f"{row.get('OSQP_med', math.nan):.1f} / {row.get('OSQP_max', math.nan):.1f} | "
             f"{row.get('OSQP_st', '-')} | {row.get('OSQP_gap', math.nan):.1e} | "
             f"{row.get('CLARABEL_med', math.nan):.1f} | {row.get('CLARABEL_gap', math.nan):.1e} "

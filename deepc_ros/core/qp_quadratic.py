@@ -308,19 +308,16 @@ class QuadraticQP:
                 act[k] = 0
                 held = None
                 continue
-            alpha, block, side = 1.0, -1, 0
-            free = act == 0
+            # ratio test: the first free row the step toward the working set's optimum meets
             with np.errstate(divide="ignore", invalid="ignore"):
-                up = np.where(free & (pu > 0), (hi - ux) / pu, np.inf)
-                dn = np.where(free & (pu < 0), (lo - ux) / pu, np.inf)
-            for ratios, s in ((up, 1), (dn, -1)):
-                j = int(np.argmin(ratios)) if ratios.size else -1
-                if j >= 0 and ratios[j] < alpha:
-                    alpha, block, side = max(float(ratios[j]), 0.0), j, s
-            if block >= 0:
+                ratios = np.where(pu > 0, hi - ux, lo - ux) / pu
+            ratios[(act != 0) | (pu == 0)] = np.inf
+            j = int(np.argmin(ratios))  # ties: the lowest row
+            if ratios[j] < 1.0:
+                alpha = max(float(ratios[j]), 0.0)
                 lam = lam + alpha * (nu - lam)
                 ux = ux + alpha * pu
-                act[block] = side
+                act[j] = 1 if pu[j] > 0 else -1
             else:  # a full step: the iterate is the working set's optimum
                 lam, ux, held = nu, u, (fac,)
 
