@@ -172,6 +172,7 @@ class DenseBackend(Backend):
             rho_g=cfg.lambda_g if quad else 0.0,
         )
         var = dict(qp=None, qp_args=qp_args, fast=None, ny=ny, rf=rf, b_parts=b_parts)
+        var["soft_q"] = bool(ny and quad)  # soft rows with a squared cost: in q, not in b
         var.update(eq_rows=eq_rows, soft_rows=soft_rows, rows=((iu, m), (iy, p)))
         if self.fast_first:
             var["fast"] = self._fast(var)
@@ -193,32 +194,28 @@ class DenseBackend(Backend):
         return None
 
     def vectors(self, u_ini, y_ini, r, var=None, u_ref=None) -> QPVectors:
-        """The per-call data of a variant (default: the problem itself)."""
-        prob, cfg = self.prob, self.prob.config
+        """The per-call data of a variant (default: the problem itself).
+
+        q and const are linear and quadratic in s = (r, u_ref, u_ini[-1], y_ini[-1], the soft
+        rows of y_ini): q = Lq s and const = s'Dq s with Lq, Dq built once per variant
+        (``_linear_map``), a few array operations per call.
+        """
+        m, p = self.prob.m, self.prob.p
         var = self.main if var is None else var
-        m, p, n = prob.m, prob.p, cfg.n
-        ny = var["ny"]
-        q = np.zeros(var["rf"])
-        iu, iy = slice(ny, ny + n * m), slice(ny + n * m, None)
-        rQ = r @ prob.Q
-        q[iy] = -2.0 * rQ.reshape(-1)
-        const = float(rQ.reshape(-1) @ r.reshape(-1))
-        if u_ref is not None:  # ||u_k - u_ref,k||_R^2
-            uR = u_ref @ prob.R
-            q[iu] = -2.0 * uR.reshape(-1)
-            const += float(uR.reshape(-1) @ u_ref.reshape(-1))
-        if self._rates is not None:  # Problem.rate_linear: only u_ini[-1], y_ini[-1] enter
-            rt = self._rates
-            u_last, y_last = u_ini[-1], y_ini[-1]
-            q[iu] += -2.0 * rt["wu"] * (rt["DuT_last"] @ u_last)
-            const += float(rt["wu"] * (u_last @ u_last))
-            if rt["DaT_last"].shape[1]:  # n >= 2
-                q[iy] += -2.0 * rt["wa"] * (rt["DaT_last"] @ -y_last)
-                const += float(rt["wa"] * (y_last @ y_last))
-        if ny and prob.quadratic:  # lambda_y ||Yp_J g - y_J||^2
-            y_soft = y_ini.reshape(-1)[var["soft_rows"]]
-            q[:ny] = -2.0 * cfg.lambda_y * y_soft
-            const += cfg.lambda_y * float(y_soft @ y_soft)
+        lin = var.get("lin") or self._linear_map(var)
+        Lq, Dq, zero_ref = lin
+        yv = y_ini.reshape(-1)
+        s = np.concatenate(
+            [
+                r.reshape(-1),
+                zero_ref if u_ref is None else u_ref.reshape(-1),
+                u_ini[-1],
+                y_ini[-1],
+                yv[var["soft_rows"]] if var["soft_q"] else zero_ref[:0],
+            ]
+        )
+        q = Lq @ s
+        const = float(s @ (Dq @ s))
         b = []
         for kind, size in var["b_parts"]:
             part = np.zeros(size)
@@ -229,13 +226,34 @@ class DenseBackend(Backend):
             else:
                 part[:p] = -y_ini[-1]
             b.append(part)
-        b0 = [u_ini.reshape(-1), y_ini.reshape(-1)[var["eq_rows"]]]
-        return QPVectors(
-            q=q,
-            b=np.concatenate(b) if b else np.zeros(0),
-            b0=np.concatenate(b0),
-            const=const,
-        )
+        b0 = u_ini.reshape(-1)
+        if var["eq_rows"].size:
+            b0 = np.concatenate([b0, yv[var["eq_rows"]]])
+        return QPVectors(q=q, b=np.concatenate(b) if b else np.zeros(0), b0=b0.copy(), const=const)
+
+    def _linear_map(self, var: dict):
+        """(Lq, Dq, zeros) of `vectors` for a variant: the terms ||y_k - r_k||_Q^2,
+        ||u_k - u_ref,k||_R^2, the squared rate terms (their offsets from u_ini[-1], y_ini[-1],
+        ``Problem.rate_linear``) and lambda_y ||Yp_J g - y_J||^2 (quadratic problem)."""
+        prob, cfg = self.prob, self.prob.config
+        m, p, n, ny = prob.m, prob.p, cfg.n, var["ny"]
+        nsoft = ny if var["soft_q"] else 0
+        cols = np.cumsum([0, n * p, n * m, m, p, nsoft])
+        sr, su, sul, syl, ss = (slice(a, b) for a, b in zip(cols[:-1], cols[1:], strict=True))
+        iu, iy = slice(ny, ny + n * m), slice(ny + n * m, var["rf"])
+        Lq, Dq = np.zeros((var["rf"], cols[-1])), np.zeros((cols[-1], cols[-1]))
+        Qn, Rn = np.kron(np.eye(n), prob.Q), np.kron(np.eye(n), prob.R)
+        Lq[iy, sr], Dq[sr, sr] = -2.0 * Qn, Qn
+        Lq[iu, su], Dq[su, su] = -2.0 * Rn, Rn
+        rt = self._rates
+        if rt is not None:
+            Lq[iu, sul], Dq[sul, sul] = -2.0 * rt["wu"] * rt["DuT_last"], rt["wu"] * np.eye(m)
+            if rt["DaT_last"].shape[1]:  # n >= 2
+                Lq[iy, syl], Dq[syl, syl] = 2.0 * rt["wa"] * rt["DaT_last"], rt["wa"] * np.eye(p)
+        if nsoft:
+            Lq[:ny, ss], Dq[ss, ss] = -2.0 * cfg.lambda_y * np.eye(ny), cfg.lambda_y * np.eye(ny)
+        var["lin"] = (Lq, Dq, np.zeros(n * m))
+        return var["lin"]
 
     def _solve_variant(self, var: dict, v: QPVectors, budget: Budget) -> QPResult:
         """Solve one variant within the budget: the active-set solver first when the variant
