@@ -51,9 +51,11 @@ from deepc_ros.core.qp_dense import QPResult, QPVectors
 MIN_REL_EIG = 1e-12
 #: Relative KKT residual (stationarity, feasibility, multiplier signs) of an accepted point.
 KKT_TOL = 1e-8
-#: Iterative refinement steps on the final active set's KKT system before the first check,
-#: and at most (more only while the check fails).
+#: Iterative refinement steps on the final active set's KKT system before the first check
+#: (1 when N'H N is conditioned below REFINE_COND: a step gains about -log10(cond eps)
+#: digits), and at most (more only while the check fails).
 REFINE_STEPS = 2
+REFINE_COND = 1e10
 REFINE_MAX = 5
 
 _potrf, _potrs, _trtrs = sl.lapack.get_lapack_funcs(("potrf", "potrs", "trtrs"), dtype=float)
@@ -93,6 +95,8 @@ class QuadraticQP:
         Hr = ZfN.T @ (self.P @ ZfN)
         Hr = 0.5 * (Hr + Hr.T) + 2.0 * self.rho_g * np.eye(Hr.shape[0])
         self.Lr = _cholesky(Hr)
+        ev = np.linalg.eigvalsh(Hr) if Hr.size else np.ones(1)
+        self.refine_steps = 1 if ev[-1] < REFINE_COND * ev[0] else REFINE_STEPS
         self.B = _trsolve(self.Lr, self.N.T).T  # N Lr^-T: W = B B'
         self.CB = self.C @ self.B
         W = self.B @ self.B.T
@@ -152,7 +156,7 @@ class QuadraticQP:
         k, re, ca = Zw.shape[1], self.re, self.c
         Zew, Zfw = Zw[:re], Zw[re:]
         new = object.__new__(QuadraticQP)
-        names = ("re", "rf", "P", "rho_g", "ib", "lo", "hi", "max_steps")
+        names = ("re", "rf", "P", "rho_g", "ib", "lo", "hi", "max_steps", "refine_steps")
         for name in (*names, "_inherit", "_inherit_src", "_inherit_ok"):
             setattr(new, name, getattr(self, name))
         new._dep, new.c = None, ca + k
@@ -329,7 +333,7 @@ class QuadraticQP:
 
     def _certified(self, g, v, steps, act, nu, qg, fac):
         """Refine the optimum of the final active set by iterative refinement on its KKT
-        system (at least REFINE_STEPS steps, at most REFINE_MAX: with lambda_y 1e8 H is
+        system (at least ``refine_steps``, at most REFINE_MAX: with lambda_y 1e8 H is
         conditioned ~1e13, a step gains 2-3 digits), then check every KKT condition;
         'solved' if they hold, else None (the caller falls back).
 
@@ -346,7 +350,7 @@ class QuadraticQP:
         for k in range(REFINE_MAX + 1):
             res = grad if Cnu is None else grad + Cnu  # must lie in range(Z_e')
             r2 = b0 - Ze @ g
-            if k >= REFINE_STEPS:
+            if k >= self.refine_steps:
                 u = C @ g
                 u_max = _amax(u)
                 tol = KKT_TOL * (1.0 + u_max)
