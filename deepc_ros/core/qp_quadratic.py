@@ -265,7 +265,13 @@ class QuadraticQP:
         """Solve one instance: the optimum ('solved'), the current feasible point
         ('time_limit': the deadline or `max_iter` active-set steps ran out) or None when the
         method did not end within its own cap ``max_steps`` or does not apply to this call
-        (the caller falls back)."""
+        (the caller falls back; the next call then starts cold)."""
+        res = self._solve(v, time_limit, max_iter)
+        if res is None:
+            self.reset()
+        return res
+
+    def _solve(self, v, time_limit, max_iter):
         t0 = time.perf_counter()
         cap = self.max_steps if max_iter is None else min(self.max_steps, int(max_iter))
         if self._dep is not None and not self._consistent(v.b0):
