@@ -9,9 +9,13 @@ the solve times per tick (rebuild included, as `solve_time` reports them), the r
 what they cost, and the loop's tracking precision c_prec.
 
 Run:  .venv/bin/python benchmarks/bench_closed_loop.py [--profiles m545_2dof,m545_4dof]
-      [--duration 20] [--repeat 3]
+      [--duration 20] [--repeat 3] [--save DIR] [--refine-steps K]
+      .venv/bin/python benchmarks/bench_closed_loop.py --compare DIR_A DIR_B
 Prints one Markdown table (docs/solver.md). The thesis profile (m545_2dof_thesis) runs OSQP
-on (6.3) and is slow: add it by name.
+on (6.3) and is slow: add it by name. --save keeps each profile's commands and c_prec
+(DIR/<profile>.npz), --compare prints how two saved sets differ (another commit, or a run with
+--refine-steps K: K refinement steps before the quadratic solver's KKT check, a more
+converged reference than the default).
 """
 
 from __future__ import annotations
@@ -27,7 +31,7 @@ import numpy as np
 DOF = {"m545_2dof": 2, "m545_4dof": 4, "m545_2dof_noisy": 2, "m545_2dof_thesis": 2}
 
 
-def run_profile(name: str, duration: float, repeat: int) -> dict:
+def run_profile(name: str, duration: float, repeat: int, save=None) -> dict:
     from deepc_ros.core import online
     from deepc_ros.experiment import closed_loop
     from deepc_ros.experiment.chain import build, read_bags
@@ -58,6 +62,9 @@ def run_profile(name: str, duration: float, repeat: int) -> dict:
     finally:
         online.OnlineDeePC.solve = solve
     st = res.solve_times * 1e3
+    if save is not None:
+        os.makedirs(save, exist_ok=True)
+        np.savez(os.path.join(save, name), u=res.u, xz=res.xz, c_prec=res.metrics["c_prec"])
     return dict(
         name=name,
         dof=dof,
@@ -80,7 +87,17 @@ def main(argv=None) -> int:
     ap.add_argument("--profiles", default="m545_2dof,m545_4dof")
     ap.add_argument("--duration", type=float, default=20.0, help="simulated seconds")
     ap.add_argument("--repeat", type=int, default=3, help="runs per profile (best, median)")
+    ap.add_argument("--save", metavar="DIR", help="keep each profile's commands and c_prec")
+    ap.add_argument("--compare", nargs=2, metavar="DIR", help="compare two --save sets")
+    ap.add_argument("--refine-steps", type=int, default=0, help="quadratic solver (0: its own)")
     args = ap.parse_args(argv)
+    if args.compare:
+        return compare(*args.compare)
+    if args.refine_steps:
+        from deepc_ros.core import qp_quadratic
+
+        qp_quadratic.REFINE_STEPS = args.refine_steps
+        qp_quadratic.REFINE_MAX = max(qp_quadratic.REFINE_MAX, args.refine_steps)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     names = [p.strip() for p in args.profiles.split(",") if p.strip()]
     unknown = [p for p in names if p not in DOF]
@@ -97,13 +114,29 @@ def main(argv=None) -> int:
     )
     print("|" + "---|" * 9)
     for name in names:
-        r = run_profile(name, args.duration, args.repeat)
+        r = run_profile(name, args.duration, args.repeat, args.save)
         print(
             f"| {r['name']} | {r['dof']} | {r['c']} | {r['ticks']} / {r['solves']} | "
             f"{r['best']:.2f} / {r['median']:.2f} | {r['x_best']:.1f} / {r['x_median']:.1f} | "
             f"{r['st'][0]:.2f} / {r['st'][1]:.2f} / {r['st'][2]:.2f} | "
             f"{r['rebuilds']}, {r['rebuild_ms']:.2f} | {r['c_prec']:.6f} |",
             flush=True,
+        )
+    return 0
+
+
+def compare(a: str, b: str) -> int:
+    """How the closed loops saved in two directories differ, per profile found in both."""
+    print(f"{a} vs {b}")
+    print("| profile | max abs command difference | max abs shovel point difference m "
+          "| c_prec m (first / second) | c_prec difference m |")  # fmt: skip
+    print("|" + "---|" * 5)
+    for name in sorted(set(os.listdir(a)) & set(os.listdir(b))):
+        x, y = np.load(os.path.join(a, name)), np.load(os.path.join(b, name))
+        print(
+            f"| {name[:-4]} | {np.abs(x['u'] - y['u']).max():.1e} | "
+            f"{np.abs(x['xz'] - y['xz']).max():.1e} | {float(x['c_prec']):.9f} / "
+            f"{float(y['c_prec']):.9f} | {float(y['c_prec']) - float(x['c_prec']):.1e} |"
         )
     return 0
 
