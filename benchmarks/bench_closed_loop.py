@@ -9,13 +9,15 @@ the solve times per tick (rebuild included, as `solve_time` reports them), the r
 what they cost, and the loop's tracking precision c_prec.
 
 Run:  .venv/bin/python benchmarks/bench_closed_loop.py [--profiles m545_2dof,m545_4dof]
-      [--duration 20] [--repeat 3] [--save DIR] [--refine-steps K]
+      [--duration 20] [--repeat 3] [--save DIR] [--refine-steps K] [--accuracy K]
       .venv/bin/python benchmarks/bench_closed_loop.py --compare DIR_A DIR_B
 Prints one Markdown table (docs/solver.md). The thesis profile (m545_2dof_thesis) runs OSQP
 on (6.3) and is slow: add it by name. --save keeps each profile's commands and c_prec
 (DIR/<profile>.npz), --compare prints how two saved sets differ (another commit, or a run with
 --refine-steps K: K refinement steps before the quadratic solver's KKT check, a more
-converged reference than the default).
+converged reference than the default). --accuracy K adds, for every K-th solve of the
+last run, the plan's distance to the optimum computed in extended precision on the same
+active set (bench_solver.plan_error_of; it slows that run down).
 """
 
 from __future__ import annotations
@@ -27,11 +29,14 @@ import time
 
 import numpy as np
 
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+from bench_solver import plan_error_of  # noqa: E402
+
 #: The profile -> its DOF (the sample bag and scenario it runs on).
 DOF = {"m545_2dof": 2, "m545_4dof": 4, "m545_2dof_noisy": 2, "m545_2dof_thesis": 2}
 
 
-def run_profile(name: str, duration: float, repeat: int, save=None) -> dict:
+def run_profile(name: str, duration: float, repeat: int, save=None, accuracy=0) -> dict:
     from deepc_ros.core import online
     from deepc_ros.experiment import closed_loop
     from deepc_ros.experiment.chain import build, read_bags
@@ -42,20 +47,24 @@ def run_profile(name: str, duration: float, repeat: int, save=None) -> dict:
     sc = Scenario(dof=dof, duration=duration, noise=0.02 if "noisy" in name else 0.0)
     vals = controller_values(name, **sc.controller_overrides())
     data = build(sc, *read_bags([f"bags/m545_{dof}dof"]), vals)
-    rebuilds = []
+    rebuilds, errors, calls = [], [], [0]
     solve = online.OnlineDeePC.solve
 
-    def timed(self, *a, **kw):  # the rebuild share of the solve times
+    def timed(self, *a, **kw):  # the rebuild share of the solve times (and plan errors)
         sol = solve(self, *a, **kw)
         if sol.info.get("rebuild_time", 0.0) > 0:
             rebuilds.append(sol.info["rebuild_time"])
+        calls[0] += 1
+        if errors is not None and calls[0] % accuracy == 0:
+            errors.append(plan_error_of(self._ctrl, (a[0], a[1], a[2], kw.get("u_ref")), sol))
         return sol
 
     walls, res = [], None
     online.OnlineDeePC.solve = timed
     try:
-        for _ in range(repeat):
+        for k in range(repeat):
             rebuilds.clear()
+            errors = [] if accuracy and k == repeat - 1 else None
             t0 = time.perf_counter()
             res = closed_loop.run(sc, data, vals)
             walls.append(time.perf_counter() - t0)
@@ -79,6 +88,7 @@ def run_profile(name: str, duration: float, repeat: int, save=None) -> dict:
         rebuilds=len(rebuilds),
         rebuild_ms=float(np.median(rebuilds)) * 1e3 if rebuilds else float("nan"),
         c_prec=res.metrics.get("c_prec", float("nan")),
+        err=float(np.nanmax(errors)) if errors and np.isfinite(errors).any() else float("nan"),
     )
 
 
@@ -90,6 +100,7 @@ def main(argv=None) -> int:
     ap.add_argument("--save", metavar="DIR", help="keep each profile's commands and c_prec")
     ap.add_argument("--compare", nargs=2, metavar="DIR", help="compare two --save sets")
     ap.add_argument("--refine-steps", type=int, default=0, help="quadratic solver (0: its own)")
+    ap.add_argument("--accuracy", type=int, default=0, help="plan error on every K-th solve")
     args = ap.parse_args(argv)
     if args.compare:
         return compare(*args.compare)
@@ -110,16 +121,16 @@ def main(argv=None) -> int:
     print(
         "| profile | DOF | columns | ticks / solves | wall s (best / median) "
         "| x real time (best / median) | solve ms median / p99 / max (rebuild incl.) "
-        "| rebuilds, ms each (median) | c_prec m |"
+        "| rebuilds, ms each (median) | c_prec m | plan error (max) |"
     )
-    print("|" + "---|" * 9)
+    print("|" + "---|" * 10)
     for name in names:
-        r = run_profile(name, args.duration, args.repeat, args.save)
+        r = run_profile(name, args.duration, args.repeat, args.save, args.accuracy)
         print(
             f"| {r['name']} | {r['dof']} | {r['c']} | {r['ticks']} / {r['solves']} | "
             f"{r['best']:.2f} / {r['median']:.2f} | {r['x_best']:.1f} / {r['x_median']:.1f} | "
             f"{r['st'][0]:.2f} / {r['st'][1]:.2f} / {r['st'][2]:.2f} | "
-            f"{r['rebuilds']}, {r['rebuild_ms']:.2f} | {r['c_prec']:.6f} |",
+            f"{r['rebuilds']}, {r['rebuild_ms']:.2f} | {r['c_prec']:.6f} | {r['err']:.1e} |",
             flush=True,
         )
     return 0

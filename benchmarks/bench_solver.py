@@ -300,46 +300,61 @@ def closed_loop(member: Member, cfg: DeePCConfig, steps: int):
     return recs, inst, ctrl
 
 
-def plan_error(member: Member, cfg: DeePCConfig, inst, every: int) -> float:
-    """Largest distance of the quadratic back-end's plan to the optimum computed in extended
-    precision (long double residuals, augmented KKT system in (g, w = Z_f g): H is never
-    formed) on the active set the back-end ended with, over every `every`-th call of a
-    replay of the loop; nan when the back-end has no active-set solver or the active set
-    was not optimal there."""
+def optimum_on_active_set(qp, v):
+    """(g, optimal) of a QuadraticQP's problem `v` with its last active set held: from the
+    augmented KKT system in (g, w = Z_f g), so that the 1e13-conditioned H is never formed,
+    refined with long double residuals; optimal: the multipliers have the right signs (g is
+    then the optimum). None on platforms without an extended long double."""
     if np.finfo(np.longdouble).eps > 1e-18:
-        return math.nan  # no extended precision on this platform
+        return None
     import scipy.linalg as sl
 
+    Ld, act = np.longdouble, qp._active
+    A = np.flatnonzero(act)
+    c, rf, re = qp.c, qp.rf, qp.re
+    n = c + rf
+    K = np.zeros((n + rf + re + A.size,) * 2, dtype=Ld)
+    K[:c, :c] = 2 * Ld(qp.rho_g) * np.eye(c)
+    K[c:n, c:n] = qp.P
+    E = K[n:, :n]
+    E[:rf, :c], E[:rf, c:] = qp.Zf, -np.eye(rf)
+    E[rf : rf + re, :c], E[rf + re :, :c] = qp.Ze, qp.C[A]
+    K[:n, n:] = E.T
+    bnd = np.where(act[A] > 0, qp.hi[A], qp.lo[A])
+    rhs = np.concatenate([np.zeros(c), -v.q, np.zeros(rf), v.b0, bnd]).astype(Ld)
+    lu = sl.lu_factor(K.astype(float))
+    x = np.zeros(rhs.size, dtype=Ld)
+    for _ in range(30):
+        x += sl.lu_solve(lu, (rhs - K @ x).astype(float)).astype(Ld)
+    return x[:c], bool(np.all(act[A] * x[n + rf + re :].astype(float) >= -1e-9))
+
+
+def plan_error_of(ctrl, call, sol) -> float:
+    """Distance of a quadratic back-end's plan `sol` for `call` to the extended-precision
+    optimum on the active set it ended with: nan when the call was not solved by the
+    active-set method (or no long double), inf when that active set is not optimal."""
+    qp = getattr(ctrl.backend, "main", {}).get("fast")
+    if qp is None or sol.info.get("quadratic") != "solved":
+        return math.nan
+    u_ini, y_ini, r, u_ref = ctrl._check_inputs(*call)
+    out = optimum_on_active_set(qp, ctrl.backend.vectors(u_ini, y_ini, r, None, u_ref))
+    if out is None:
+        return math.nan
+    if not out[1]:
+        return math.inf
+    u = (ctrl.data.Uf.astype(np.longdouble) @ out[0]).astype(float).reshape(sol.u.shape)
+    return float(np.abs(np.clip(u, ctrl.u_min, ctrl.u_max) - sol.u).max())
+
+
+def plan_error(member: Member, cfg: DeePCConfig, inst, every: int) -> float:
+    """The largest `plan_error_of` over every `every`-th call of a replay of the loop."""
     ctrl = DeePC(member.data, cfg)
-    worst = 0.0
+    errs = [math.nan]
     for k, call in enumerate(inst):
         sol = ctrl.solve(*call)
-        qp = getattr(ctrl.backend, "main", {}).get("fast")
-        if k % every or qp is None or sol.info.get("quadratic") != "solved":
-            continue
-        v = ctrl.backend.vectors(*ctrl._check_inputs(*call)[:3])
-        Ld, act = np.longdouble, qp._active
-        A = np.flatnonzero(act)
-        c, rf, re = qp.c, qp.rf, qp.re
-        n = c + rf
-        K = np.zeros((n + rf + re + A.size,) * 2, dtype=Ld)
-        K[:c, :c] = 2 * Ld(qp.rho_g) * np.eye(c)
-        K[c:n, c:n] = qp.P
-        E = K[n:, :n]
-        E[:rf, :c], E[:rf, c:] = qp.Zf, -np.eye(rf)
-        E[rf : rf + re, :c], E[rf + re :, :c] = qp.Ze, qp.C[A]
-        K[:n, n:] = E.T
-        bnd = np.where(act[A] > 0, qp.hi[A], qp.lo[A])
-        rhs = np.concatenate([np.zeros(c), -v.q, np.zeros(rf), v.b0, bnd]).astype(Ld)
-        lu = sl.lu_factor(K.astype(float))
-        x = np.zeros(rhs.size, dtype=Ld)
-        for _ in range(30):
-            x += sl.lu_solve(lu, (rhs - K @ x).astype(float)).astype(Ld)
-        if not np.all(act[A] * x[n + rf + re :].astype(float) >= -1e-9):
-            return math.nan
-        u = (member.data.Uf.astype(Ld) @ x[:c]).astype(float).reshape(sol.u.shape)
-        worst = max(worst, float(np.abs(np.clip(u, ctrl.u_min, ctrl.u_max) - sol.u).max()))
-    return worst
+        if k % every == 0:
+            errs.append(plan_error_of(ctrl, call, sol))
+    return float(np.nanmax(errs)) if np.isfinite(errs).any() else math.nan
 
 
 def pct(times, q):
