@@ -5,6 +5,8 @@ artifact built from the sample bag of its DOF (bags/m545_2dof, bags/m545_4dof), 
 product settings of the profile (time_limit replaced by no deadline, as the loop runs). One
 row per profile: the wall time of the whole loop (simulator, controller front end, solves
 and the online data update's rebuilds; best and median of --repeat runs) as x real time,
+the same on the process's CPU time (what the loop costs without the time other processes
+take from it on a shared machine),
 the solve times per tick (rebuild included, as `solve_time` reports them), the rebuilds and
 what they cost, and the loop's tracking precision c_prec.
 
@@ -59,15 +61,16 @@ def run_profile(name: str, duration: float, repeat: int, save=None, accuracy=0) 
             errors.append(plan_error_of(self._ctrl, (a[0], a[1], a[2], kw.get("u_ref")), sol))
         return sol
 
-    walls, res = [], None
+    walls, cpus, res = [], [], None
     online.OnlineDeePC.solve = timed
     try:
         for k in range(repeat):
             rebuilds.clear()
             errors = [] if accuracy and k == repeat - 1 else None
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.process_time()
             res = closed_loop.run(sc, data, vals)
             walls.append(time.perf_counter() - t0)
+            cpus.append(time.process_time() - c0)
     finally:
         online.OnlineDeePC.solve = solve
     st = res.solve_times * 1e3
@@ -84,6 +87,7 @@ def run_profile(name: str, duration: float, repeat: int, save=None, accuracy=0) 
         median=float(np.median(walls)),
         x_best=duration / min(walls),
         x_median=duration / float(np.median(walls)),
+        x_cpu=duration / min(cpus),
         st=(np.median(st), np.percentile(st, 99), st.max()) if st.size else (np.nan,) * 3,
         rebuilds=len(rebuilds),
         rebuild_ms=float(np.median(rebuilds)) * 1e3 if rebuilds else float("nan"),
@@ -120,15 +124,17 @@ def main(argv=None) -> int:
     )
     print(
         "| profile | DOF | columns | ticks / solves | wall s (best / median) "
-        "| x real time (best / median) | solve ms median / p99 / max (rebuild incl.) "
+        "| x real time (best / median) | x real time on CPU time (best) "
+        "| solve ms median / p99 / max (rebuild incl.) "
         "| rebuilds, ms each (median) | c_prec m | plan error (max) |"
     )
-    print("|" + "---|" * 10)
+    print("|" + "---|" * 11)
     for name in names:
         r = run_profile(name, args.duration, args.repeat, args.save, args.accuracy)
         print(
             f"| {r['name']} | {r['dof']} | {r['c']} | {r['ticks']} / {r['solves']} | "
             f"{r['best']:.2f} / {r['median']:.2f} | {r['x_best']:.1f} / {r['x_median']:.1f} | "
+            f"{r['x_cpu']:.1f} | "
             f"{r['st'][0]:.2f} / {r['st'][1]:.2f} / {r['st'][2]:.2f} | "
             f"{r['rebuilds']}, {r['rebuild_ms']:.2f} | {r['c_prec']:.6f} | {r['err']:.1e} |",
             flush=True,

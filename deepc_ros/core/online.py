@@ -125,7 +125,7 @@ class OnlineDeePC:
         u_ini = np.asarray(u_ini, dtype=float)
         y_ini = np.asarray(y_ini, dtype=float)
         rebuild, error = 0.0, ""
-        finite = np.all(np.isfinite(u_ini)) and np.all(np.isfinite(y_ini))
+        finite = np.isfinite(u_ini).all() and np.isfinite(y_ini).all()
         if u_ini.ndim == 2 and y_ini.ndim == 2 and finite:
             self._record(u_ini, y_ini)
             full = len(self._u) == self.window

@@ -333,7 +333,7 @@ class DenseBackend(Backend):
             **res.info,
         }
         status = res.status
-        if status == "failed" or not np.all(np.isfinite(g)):
+        if status == "failed" or not np.isfinite(g).all():
             return Outcome("failed", g, res.iterations + res.face_solves, info=info)
         sigma = None
         if status == "solved" and var["eq_rows"].size:  # held rows: exactly zero
