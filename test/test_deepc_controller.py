@@ -37,10 +37,11 @@ from std_msgs.msg import Float64MultiArray
 
 from deepc_ros.core.control_loop import ERROR, OK, WARN
 from deepc_ros.core.hankel import HankelData
+from deepc_ros.core.kinematics import inverse_kinematics_2dof
 from deepc_ros.nodes.common import stamp_from_seconds
 from deepc_ros.nodes.deepc_controller import DeePCController
 from deepc_ros.nodes.m545_sim import M545SimNode
-from deepc_ros.sim.m545 import M545Sim, inverse_kinematics_2dof
+from deepc_ros.sim.m545 import M545Sim
 
 DT, T_INI, N, T_DATA = 0.05, 20, 20, 250
 JOINTS, OUTPUTS = ["boom", "dipper"], ["x", "z"]
@@ -104,7 +105,6 @@ def controller_params(path, **overrides) -> dict:
         "reference.lead_in": LEAD_IN,
         "u_min": [-U_MAX],
         "u_max": [U_MAX],
-        "lambda_g": 30.0,  # TODO(robustness): the profile's 3.0 diverges on these data
         "use_sim_time": True,
     }
     params.update(overrides)

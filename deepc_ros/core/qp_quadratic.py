@@ -45,9 +45,10 @@ import scipy.linalg as sl
 
 from deepc_ros.core.qp_dense import QPResult, QPVectors
 
-#: Smallest eigenvalue of M relative to its largest, and smallest diagonal of R (QR of Z_e')
-#: relative to its largest, below which they count as singular: M's submatrices are then
-#: checked per working set, Z_e's dependent rows per call.
+#: Smallest squared pivot of the Cholesky factor of a working set's submatrix of M relative
+#: to M's largest diagonal, and smallest diagonal of R (QR of Z_e') relative to its largest,
+#: below which they count as singular: that working set is left to the caller, Z_e's
+#: dependent rows are checked per call.
 MIN_REL_EIG = 1e-12
 #: Relative KKT residual (stationarity, feasibility, multiplier signs) of an accepted point.
 KKT_TOL = 1e-8
@@ -59,6 +60,8 @@ REFINE_COND = 1e10
 REFINE_MAX = 5
 
 _potrf, _potrs, _trtrs = sl.lapack.get_lapack_funcs(("potrf", "potrs", "trtrs"), dtype=float)
+(_trsm,) = sl.blas.get_blas_funcs(("trsm",), dtype=float)
+_geqrf, _orgqr = sl.lapack.get_lapack_funcs(("geqrf", "orgqr"), dtype=float)
 
 
 class QuadraticQP:
@@ -67,10 +70,12 @@ class QuadraticQP:
     Z: (re + rf, c), the first re rows equalities; P: (rf, rf) PSD; lo, hi: (rf,) bounds on w
     (+-inf: none); rho_g > 0. w_shift: optional (rf,) row whose previous active state each row
     inherits at the next call (-1: none), the warm start of a receding horizon.
+    refine_steps: refinement steps before the first KKT check (None: from the conditioning
+    of N'H N, an eigenvalue computation; a rebuild on other columns passes the artifact's).
     Raises ValueError when rho_g is not positive.
     """
 
-    def __init__(self, Z, re, P, lo, hi, rho_g, w_shift=None):
+    def __init__(self, Z, re, P, lo, hi, rho_g, w_shift=None, refine_steps=None):
         Z = np.asarray(Z, dtype=float)
         self.re, self.c = int(re), Z.shape[1]
         self.Ze = np.ascontiguousarray(Z[: self.re])
@@ -92,24 +97,22 @@ class QuadraticQP:
         # products is formed how was chosen by measured accuracy and refinement steps over the
         # bench_solver family; docs/solver.md)
         ZfN, ZfPb = self.Zf @ self.N, self.Zf @ self.Pb
-        Hr = ZfN.T @ (self.P @ ZfN)
-        Hr = 0.5 * (Hr + Hr.T) + 2.0 * self.rho_g * np.eye(Hr.shape[0])
+        Hr = ZfN.T @ (self.P @ ZfN)  # (not as (S'Z_f N)'(S'Z_f N), P = SS': less accurate)
+        Hr = 0.5 * (Hr + Hr.T)
+        Hr.flat[:: Hr.shape[0] + 1] += 2.0 * self.rho_g
         self.Lr = _cholesky(Hr)
-        ev = np.linalg.eigvalsh(Hr) if Hr.size else np.ones(1)
-        self.refine_steps = 1 if ev[-1] < REFINE_COND * ev[0] else REFINE_STEPS
-        self.B = _trsolve(self.Lr, self.N.T).T  # N Lr^-T: W = B B'
+        if refine_steps is None:
+            ev = np.linalg.eigvalsh(Hr) if Hr.size else np.ones(1)
+            refine_steps = 1 if ev[-1] < REFINE_COND * ev[0] else REFINE_STEPS
+        self.refine_steps = int(refine_steps)
+        # N Lr^-T (W = B B'), as the right-side triangular solve B Lr' = N
+        self.B = _trsm(1.0, self.Lr, self.N, side=1, lower=1, trans_a=1) if self.N.size else self.N
         self.CB = self.C @ self.B
         W = self.B @ self.B.T
-        # the optimum without bounds is g0 = G [q; b0] = [0, Pb] [q; b0] - W F [q; b0]
-        H = self.Zf.T @ self.P @ self.Zf + 2.0 * self.rho_g * np.eye(self.c)
-        HPb = 0.5 * (H + H.T) @ self.Pb
-        self.F = np.hstack([self.Zf.T, HPb])
+        # the optimum without bounds is g0 = Kb b0 - W q_g, Kb = (I - W H) Pb
+        self.HPb = self.Zf.T @ (self.P @ ZfPb) + 2.0 * self.rho_g * self.Pb  # H Pb
         self._ext = (ZfN, ZfPb)  # for extend
-        G = -(W @ self.F)
-        G[:, self.rf :] += self.Pb
-        M = self.CB @ self.CB.T
-        ev = np.linalg.eigvalsh(0.5 * (M + M.T)) if self.ib.size else np.ones(1)
-        self._finish(W, G, M, self.B @ self.CB.T, (ev[0], ev[-1]))
+        self._finish(W, self.Pb - W @ self.HPb, self.CB @ self.CB.T, self.B @ self.CB.T)
         # warm start over the bounded rows: which previous bounded row each one inherits
         pos = -np.ones(self.rf, dtype=int)
         pos[self.ib] = np.arange(self.ib.size)
@@ -122,21 +125,17 @@ class QuadraticQP:
         self.extendable = self._dep is None
         self.reset()
 
-    def _finish(self, W, G, M, WC, m_eig):
-        """Store the per-call operators (C-ordered for matrix-vector products); m_eig: M's
-        extreme eigenvalues (or a lower and an upper bound of them)."""
+    def _finish(self, W, Kb, M, WC):
+        """Store the per-call operators (C-ordered for matrix-vector products)."""
         self.W = np.ascontiguousarray(W)
-        self.G = np.ascontiguousarray(G)
-        self.Kb = self.G[:, self.rf :]  # the b0 part of G: (I - W H) Pb
+        self.Kb = np.ascontiguousarray(Kb)
         self.M = np.ascontiguousarray(0.5 * (M + M.T))
         self.WC = np.ascontiguousarray(WC)
         self.PbT = np.ascontiguousarray(self.Pb.T)
         self._mdiag = float(self.M.diagonal().max(initial=0.0))
-        # M positive definite: every working set solvable, and the all-rows hold of the
-        # feasible start; else each working set's submatrix is checked when it is factored
-        self._meig = m_eig
+        # M's Cholesky factor for the all-rows hold of the feasible start, on first use;
+        # False when M is singular (then that start is left to the caller)
         self._LM = None
-        self.m_pd = bool(m_eig[0] > MIN_REL_EIG * max(m_eig[1], 0.0))
         self.extendable = False
 
     def reset(self):
@@ -147,7 +146,7 @@ class QuadraticQP:
     def extend(self, Zw) -> QuadraticQP:
         """This problem with the columns Zw (re + rf, k) appended to Z, from this one's
         factorizations: N gains the k orthonormal columns of [-T; I] (T = Pb Z_e,w; they are
-        orthogonal to [N; 0]), N'H N a block row (block Cholesky), W, M, W C' and the map G
+        orthogonal to [N; 0]), N'H N a block row (block Cholesky), W, M, W C' and Kb
         a rank-k term. The warm start is this problem's. ValueError when it does not apply
         (dependent equality rows) or the new block is not positive definite."""
         if not self.extendable:
@@ -184,21 +183,14 @@ class QuadraticQP:
         Ba, Bb = B2[:ca], B2[ca:]
         W = B2 @ B2.T
         W[:ca, :ca] += self.W
-        BF = Ba.T @ self.F + Bb.T @ np.hstack([Zfw.T, Y])
-        G = -(B2 @ BF)
-        G[:ca] += self.G
+        # Kb = Pb - W H Pb: the new W term times H Pb, whose new rows are Y
+        Kb = -(B2 @ (Ba.T @ self.HPb + Bb.T @ Y))
+        Kb[:ca] += self.Kb
         WC = B2 @ K.T
         WC[:ca] += self.WC
         new.Pb = np.zeros((new.c, re))
         new.Pb[:ca] = self.Pb
-        # M = M_a + K K': its eigenvalues lie in [lo_a, hi_a + ||K||_F^2]; computed only when
-        # that bound does not show M positive definite
-        M = self.M + K @ K.T
-        m_eig = (self._meig[0], self._meig[1] + float(np.einsum("ij,ij->", K, K)))
-        if not m_eig[0] > MIN_REL_EIG * m_eig[1] and self.ib.size:
-            ev = np.linalg.eigvalsh(0.5 * (M + M.T))
-            m_eig = (ev[0], ev[-1])
-        new._finish(W, G, M, WC, m_eig)
+        new._finish(W, Kb, self.M + K @ K.T, WC)
         new._active = self._active.copy()
         return new
 
@@ -250,12 +242,13 @@ class QuadraticQP:
                 return lam, u, act, (fac,)
         else:
             u = u0
-        if not self.m_pd:
-            return None
-        # hold every bounded row at the clipped value (M is positive definite: solvable)
-        target = np.clip(u, self.lo, self.hi)
+        # hold every bounded row at the clipped value (when M is positive definite)
         if self._LM is None:  # factored on first use (the warm start usually avoids it)
-            self._LM = _cholesky(self.M)
+            self._LM = self._factor(np.arange(self.ib.size))
+            self._LM = False if self._LM is None else self._LM
+        if self._LM is False:
+            return None
+        target = np.clip(u, self.lo, self.hi)
         lam = _potrs(self._LM, u0 - target, lower=1)[0]
         act = np.where(target >= self.hi, 1, np.where(target <= self.lo, -1, 0))
         return lam, u0 - self.M @ lam, act, None
@@ -277,7 +270,7 @@ class QuadraticQP:
         if self._dep is not None and not self._consistent(v.b0):
             return None  # b0 contradicts the dependent equality rows: infeasible here
         qg = self.Zf.T @ v.q
-        g0 = self.G @ np.concatenate([v.q, v.b0])
+        g0 = self.Kb @ v.b0 - self.W @ qg
         u0 = self.C @ g0
         act = self._active[self._inherit_src] * self._inherit_ok
         start = self._feasible_start(u0, act)
@@ -419,11 +412,14 @@ def _null_space(Ze):
     re, c = Ze.shape
     if not re:
         return np.zeros((c, 0)), np.eye(c), None
-    if re <= c:
-        Qf, Rf = sl.qr(Ze.T, mode="full")
-        d = np.abs(np.diag(Rf))
-        if d.min() > MIN_REL_EIG * d.max():
-            R1 = Rf[:re]
+    if re <= c:  # Householder QR of Z_e' and its full Q (LAPACK directly: no wrapper checks)
+        qr, tau, _, info = _geqrf(Ze.T)
+        R1 = np.triu(qr[:re])
+        d = np.abs(np.diag(R1))
+        if info == 0 and d.min() > MIN_REL_EIG * d.max():
+            full = np.zeros((c, c), order="F")
+            full[:, :re] = qr
+            Qf = _orgqr(full, tau)[0]
             return _trtrs(R1, Qf[:, :re].T, lower=0)[0].T, Qf[:, re:], None
     # dependent rows: Z_e' Pi = Q [R11 R12; 0 0], rank r, Pi the column pivoting
     Qf, Rf, piv = sl.qr(Ze.T, mode="full", pivoting=True)

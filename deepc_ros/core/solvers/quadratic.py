@@ -10,7 +10,9 @@ or the call do not suit it, the interior point method of the dense back-end solv
 on the first fallback, not with the back-end.
 
 ``extended`` gives the back-end of the same problem on data with appended columns (the
-online data update) from this one's factorizations, warm-started from a given back-end.
+online data update) from this one's factorizations, ``rebuilt`` the one on other columns (the
+online selection) without rebuilding what does not depend on them; both warm-started from a
+given back-end.
 
 max_iter counts active-set steps plus, after a fallback, interior point iterations and face
 solves of a call.
@@ -34,7 +36,7 @@ class QuadraticBackend(DenseBackend):
     problems = ("quadratic",)
     fast_first = True
 
-    def _fast(self, var):
+    def _fast(self, var, refine_steps=None):
         a = var["qp_args"]
         if a["A"].shape[0] or not a["rho_g"] > 0 or a["lam_g"] > 0:
             return None  # not all-quadratic (lambda_g = 0): the interior point method only
@@ -43,7 +45,9 @@ class QuadraticBackend(DenseBackend):
         for blk, width in var["rows"]:
             shift[blk.start : blk.stop - width] += width
         try:
-            return QuadraticQP(a["Z"], a["re"], a["P"], a["lo"], a["hi"], a["rho_g"], shift)
+            return QuadraticQP(
+                a["Z"], a["re"], a["P"], a["lo"], a["hi"], a["rho_g"], shift, refine_steps
+            )
         except ValueError:
             return None  # data not fit for it: the IPM copes
 
@@ -70,6 +74,30 @@ class QuadraticBackend(DenseBackend):
         new.prob = prob
         args = dict(var["qp_args"], Z=Z)
         new.main = dict(var, qp=None, qp_args=args, fast=new_fast)
+        new.reset()
+        if warm is not None:
+            new.take_warm_start(warm)
+        return new
+
+    def rebuilt(self, prob: Problem, warm: DenseBackend | None = None):
+        """This back-end on `prob`, whose data have other columns of the same rows (the
+        online selection): what does not depend on the columns is kept (problem, weights,
+        variant layout, the linear map of the call data), the active-set solver is built on
+        the new columns (with this one's refinement depth), the interior point fallback on
+        first use; the warm start taken from `warm`. None when this back-end has no
+        active-set solver (then build the back-end from scratch)."""
+        var = self.main
+        if var["fast"] is None or self._variants is not None:
+            return None
+        if "lin" not in var:  # the call data's linear map: columns do not enter it
+            self._linear_map(var)
+        Z = self._stack(prob.data, var["eq_rows"], var["soft_rows"])
+        new = copy.copy(self)
+        new.prob = prob
+        new.main = dict(var, qp=None, qp_args=dict(var["qp_args"], Z=Z), fast=None)
+        new.main["fast"] = new._fast(new.main, refine_steps=var["fast"].refine_steps)
+        if new.main["fast"] is None:
+            return None
         new.reset()
         if warm is not None:
             new.take_warm_start(warm)
