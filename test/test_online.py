@@ -139,6 +139,8 @@ def test_selecting_rebuilds_on_the_nearest_columns_every_few_calls():
     ref = DeePC(nearest_columns(d, y_ini, r, d.columns // 2), _config()).solve(u_ini, y_ini, r)
     np.testing.assert_allclose(sols[-1].u, ref.u, atol=1e-9)
     assert all(s.info["online_columns"] == 0 for s in sols)
+    # the quadratic back-end was rebuilt on the selection, its fallback not built yet
+    assert ctrl._ctrl.backend.main["qp"] is None and ctrl._ctrl.data.columns == d.columns // 2
 
 
 def test_a_failed_rebuild_keeps_the_previous_data(monkeypatch):
