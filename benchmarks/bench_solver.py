@@ -304,32 +304,14 @@ def closed_loop(member: Member, cfg: DeePCConfig, steps: int):
 
 
 def optimum_on_active_set(qp, v):
-    """(g, optimal) of a QuadraticQP's problem `v` with its last active set held: from the
-    augmented KKT system in (g, w = Z_f g), so that the 1e13-conditioned H is never formed,
-    refined with long double residuals; optimal: the multipliers have the right signs (g is
-    then the optimum). None on platforms without an extended long double."""
-    if np.finfo(np.longdouble).eps > 1e-18:
-        return None
-    import scipy.linalg as sl
+    """test/deepc_reference.optimum_on_active_set (the extended-precision optimum on qp's
+    active set)."""
+    import os
 
-    Ld, act = np.longdouble, qp._active
-    A = np.flatnonzero(act)
-    c, rf, re = qp.c, qp.rf, qp.re
-    n = c + rf
-    K = np.zeros((n + rf + re + A.size,) * 2, dtype=Ld)
-    K[:c, :c] = 2 * Ld(qp.rho_g) * np.eye(c)
-    K[c:n, c:n] = qp.P
-    E = K[n:, :n]
-    E[:rf, :c], E[:rf, c:] = qp.Zf, -np.eye(rf)
-    E[rf : rf + re, :c], E[rf + re :, :c] = qp.Ze, qp.C[A]
-    K[:n, n:] = E.T
-    bnd = np.where(act[A] > 0, qp.hi[A], qp.lo[A])
-    rhs = np.concatenate([np.zeros(c), -v.q, np.zeros(rf), v.b0, bnd]).astype(Ld)
-    lu = sl.lu_factor(K.astype(float))
-    x = np.zeros(rhs.size, dtype=Ld)
-    for _ in range(30):
-        x += sl.lu_solve(lu, (rhs - K @ x).astype(float)).astype(Ld)
-    return x[:c], bool(np.all(act[A] * x[n + rf + re :].astype(float) >= -1e-9))
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "test"))
+    from deepc_reference import optimum_on_active_set as reference
+
+    return reference(qp, v)
 
 
 def plan_error_of(ctrl, call, sol) -> float:

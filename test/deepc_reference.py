@@ -223,20 +223,21 @@ class Pulley:
         self.x = self.A @ self.x + self.B * float(u)
 
 
-def two_link_closed_loop(ctrl, t_ini, n, steps, reset_each_step=False, break_at=None):
+def two_link_closed_loop(ctrl, t_ini, n, steps, reset_each_step=False, break_at=None, offset=0.0):
     """Track the step (0.3, 0.5) on the linear two-link arm: (solutions, the (u_ini, y_ini,
-    r) of every call). `break_at`: at that step the history restarts (other rows)."""
+    r) of every call). `break_at`: at that step the history restarts (other rows). `offset`:
+    added to every output and to the target (data with outputs far from zero)."""
     from deepc_ros.sim.two_link import LinearTwoLink
 
     plant = LinearTwoLink(0.05)
     plant.reset()
-    hu, hy = [np.zeros(2)] * t_ini, [np.zeros(2)] * t_ini  # at rest: a true trajectory
-    target = np.tile([0.3, 0.5], (n, 1))
+    hu, hy = [np.zeros(2)] * t_ini, [np.full(2, offset)] * t_ini  # at rest: a true trajectory
+    target = np.tile([0.3, 0.5], (n, 1)) + offset
     sols, calls = [], []
     for k in range(steps):
         if k == break_at:  # the rows no longer continue the last call's
-            hu, hy = [np.zeros(2)] * t_ini, [np.full(2, 0.01)] * t_ini
-        y_now = plant.output()
+            hu, hy = [np.zeros(2)] * t_ini, [np.full(2, 0.01 + offset)] * t_ini
+        y_now = plant.output() + offset
         call = (np.array(hu[-t_ini:]), np.array(hy[-t_ini:]), target)
         if reset_each_step:
             ctrl.reset()
@@ -247,3 +248,32 @@ def two_link_closed_loop(ctrl, t_ini, n, steps, reset_each_step=False, break_at=
         hy.append(y_now)
         plant.step(sol.u[0])
     return sols, calls
+
+
+def optimum_on_active_set(qp, v):
+    """(g, optimal) of a QuadraticQP's problem `v` with its last active set held: from the
+    augmented KKT system in (g, w = Z_f g), so that the ~1e13-conditioned H is never formed,
+    refined with long double residuals; optimal: the multipliers have the right signs (g is
+    then the optimum). None on platforms without an extended long double."""
+    import scipy.linalg as sl
+
+    if np.finfo(np.longdouble).eps > 1e-18:
+        return None
+    Ld, act = np.longdouble, qp._active
+    A = np.flatnonzero(act)
+    c, rf, re = qp.c, qp.rf, qp.re
+    n = c + rf
+    K = np.zeros((n + rf + re + A.size,) * 2, dtype=Ld)
+    K[:c, :c] = 2 * Ld(qp.rho_g) * np.eye(c)
+    K[c:n, c:n] = qp.P
+    E = K[n:, :n]
+    E[:rf, :c], E[:rf, c:] = qp.Zf, -np.eye(rf)
+    E[rf : rf + re, :c], E[rf + re :, :c] = qp.Ze, qp.C[A]
+    K[:n, n:] = E.T
+    bnd = np.where(act[A] > 0, qp.hi[A], qp.lo[A])
+    rhs = np.concatenate([np.zeros(c), -v.q, np.zeros(rf), v.b0, bnd]).astype(Ld)
+    lu = sl.lu_factor(K.astype(float))
+    x = np.zeros(rhs.size, dtype=Ld)
+    for _ in range(30):
+        x += sl.lu_solve(lu, (rhs - K @ x).astype(float)).astype(Ld)
+    return x[:c], bool(np.all(act[A] * x[n + rf + re :].astype(float) >= -1e-9))

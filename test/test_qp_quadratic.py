@@ -4,8 +4,11 @@ started, deterministic, a feasible point at the deadline, and a clear fallback."
 
 import numpy as np
 import pytest
-import scipy.linalg as sl
-from deepc_reference import assert_matches_reference, two_link_closed_loop
+from deepc_reference import (
+    assert_matches_reference,
+    optimum_on_active_set,
+    two_link_closed_loop,
+)
 
 from deepc_ros.core import qp_quadratic
 from deepc_ros.core.deepc import DeePC, DeePCConfig
@@ -213,31 +216,6 @@ def test_extend_by_columns_matches_a_fresh_build_and_keeps_the_warm_start():
         dep.extend(Z[:, :3])
 
 
-def _optimum_on_working_set(qp, v):
-    """g of the optimum with qp's last active set held, from the augmented KKT system in
-    (g, w = Z_f g) (no H formed: it is conditioned ~1e13 here), refined with long-double
-    residuals; and whether its multipliers have the right signs (then it is the optimum)."""
-    L = np.longdouble
-    act = qp._active
-    A = np.flatnonzero(act)
-    c, rf, re, k = qp.c, qp.rf, qp.re, A.size
-    n = c + rf
-    Hh = np.zeros((n, n), dtype=L)
-    Hh[:c, :c] = 2 * L(qp.rho_g) * np.eye(c, dtype=L)
-    Hh[c:, c:] = qp.P
-    E = np.zeros((rf + re + k, n), dtype=L)
-    E[:rf, :c], E[:rf, c:] = qp.Zf, -np.eye(rf, dtype=L)
-    E[rf : rf + re, :c], E[rf + re :, :c] = qp.Ze, qp.C[A]
-    K = np.block([[Hh, E.T], [E, np.zeros((E.shape[0],) * 2, dtype=L)]])
-    bnd = np.where(act[A] > 0, qp.hi[A], qp.lo[A])
-    rhs = np.concatenate([np.zeros(c), -v.q, np.zeros(rf), v.b0, bnd]).astype(L)
-    lu = sl.lu_factor(K.astype(float))
-    x = np.zeros(rhs.size, dtype=L)
-    for _ in range(30):
-        x += sl.lu_solve(lu, (rhs - K @ x).astype(float)).astype(L)
-    return x[:c], bool(np.all(act[A] * x[n + rf + re :].astype(float) >= -1e-9))
-
-
 @pytest.mark.skipif(np.finfo(np.longdouble).eps > 1e-18, reason="needs 80-bit long double")
 def test_a_1e8_weight_on_offset_outputs_keeps_the_plan_exact():
     """lambda_y 1e8 with outputs far from zero (the M545 shovel at x ~ 5.5 m) conditions H at
@@ -246,34 +224,13 @@ def test_a_1e8_weight_on_offset_outputs_keeps_the_plan_exact():
     data = _two_link_data()
     off = HankelData(data.Up, data.Yp + 5.0, data.Uf, data.Yf + 5.0, T_INI, N, 0.05)
     ctrl = DeePC(off, _config(lambda_y=1e8, lambda_g=0.5, Q=[1000.0, 1000.0]))
-    sols, calls = two_link_closed_loop_offset(ctrl)
+    sols, calls = two_link_closed_loop(ctrl, T_INI, N, 20, offset=5.0)
     qp = ctrl.backend.main["fast"]
     for sol, (u_ini, y_ini, r) in list(zip(sols, calls, strict=True))[::5]:
         assert sol.status == "solved" and sol.info["quadratic"] == "solved"
         v = ctrl.backend.vectors(u_ini, y_ini, r)
         res = qp.solve(v)  # the same call again: qp._active is its optimal active set
-        g, optimal = _optimum_on_working_set(qp, v)
+        g, optimal = optimum_on_active_set(qp, v)
         assert optimal and np.count_nonzero(qp._active)  # some bounds held
         u_star = (off.Uf.astype(np.longdouble) @ g).astype(float)
         np.testing.assert_allclose(off.Uf @ res.g, u_star, rtol=0, atol=1e-9)
-
-
-def two_link_closed_loop_offset(ctrl, steps=20):
-    """The two-link step response with every output shifted by +5 (as in the data)."""
-    from deepc_ros.sim.two_link import LinearTwoLink
-
-    plant = LinearTwoLink(0.05)
-    plant.reset()
-    hu, hy = [np.zeros(2)] * T_INI, [np.full(2, 5.0)] * T_INI
-    target = np.tile([5.3, 5.5], (N, 1))
-    sols, calls = [], []
-    for _ in range(steps):
-        y_now = plant.output() + 5.0
-        call = (np.array(hu[-T_INI:]), np.array(hy[-T_INI:]), target)
-        sol = ctrl.solve(*call)
-        sols.append(sol)
-        calls.append(call)
-        hu.append(sol.u[0])
-        hy.append(y_now)
-        plant.step(sol.u[0])
-    return sols, calls
