@@ -78,8 +78,9 @@ REALTIME_HR_Y = 4.0
 #: data (benchmarks/coverage_calibration.py, docs/results): every run at >= 0.9 met the 2-DOF
 #: targets, below it some did not.
 COVERAGE_THRESHOLD = 0.9
-#: Below this share the data cannot serve the reference: the demo and the suite stop with one
-#: line (the lowest coverage at which a calibration run still met the targets was 0.24).
+#: Below this share (in shovel space) the data cannot serve the reference: the demo and the
+#: suite stop with one line (the lowest coverage at which a calibration run still met the
+#: targets was 0.24).
 COVERAGE_STOP = 0.2
 
 

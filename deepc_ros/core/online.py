@@ -18,13 +18,14 @@ from the new call's rows, so a window never joins two separate stretches of the 
 
 from __future__ import annotations
 
+import copy
 import time
 from collections import deque
 from dataclasses import replace
 
 import numpy as np
 
-from deepc_ros.core.deepc import DeePC, DeePCConfig, DeePCSolution
+from deepc_ros.core.deepc import DeePC, DeePCConfig, DeePCSolution, blas_limit
 from deepc_ros.core.hankel import HankelData
 
 #: Default of the controller parameter online.every (the pipeline's ONLINE_EVERY).
@@ -100,6 +101,7 @@ class OnlineDeePC:
         self._u: deque = deque(maxlen=self.window)
         self._y: deque = deque(maxlen=self.window)
         self._since = None  # calls since the last rebuild of this stretch (None: none yet)
+        self._last = None  # the last recorded call's (u_ini, y_ini)
         self.rebuilds = 0
 
     def __getattr__(self, name):  # Q, R, u_min, cost_of, ... of the controller in use
@@ -115,32 +117,34 @@ class OnlineDeePC:
         self._u.clear()
         self._y.clear()
         self._since = None
+        self._last = None
         self._ctrl = self._base
         self._fresh = self._selecting
         self._appended = 0
         self._base.reset()
 
     def _record(self, u_ini: np.ndarray, y_ini: np.ndarray) -> None:
-        t, tail = u_ini.shape[0], len(self._u) - (u_ini.shape[0] - 1)
-        if tail >= 1:  # the last t - 1 rows seen must be this call's first t - 1
-            prev_u = np.array(list(self._u)[tail:]).reshape(t - 1, u_ini.shape[1])
-            prev_y = np.array(list(self._y)[tail:]).reshape(t - 1, y_ini.shape[1])
-            if np.array_equal(prev_u, u_ini[:-1]) and np.array_equal(prev_y, y_ini[:-1]):
+        last = self._last  # the previous call's rows: the collection's last t rows
+        if last is not None and u_ini.shape == last[0].shape and y_ini.shape == last[1].shape:
+            # this call continues the stretch when its first t - 1 rows are the last t - 1
+            if np.array_equal(last[0][1:], u_ini[:-1]) and np.array_equal(last[1][1:], y_ini[:-1]):
                 self._u.append(u_ini[-1].copy())
                 self._y.append(y_ini[-1].copy())
+                self._last = (u_ini.copy(), y_ini.copy())
                 return
         self._u.clear()
         self._y.clear()
         self._since = None
         self._u.extend(np.array(u_ini, dtype=float))
         self._y.extend(np.array(y_ini, dtype=float))
+        self._last = (u_ini.copy(), y_ini.copy())
 
     def solve(self, u_ini, y_ini, r, u_ref=None) -> DeePCSolution:
         """Record this call's rows, rebuild when due, then solve (DeePC.solve)."""
         u_ini = np.asarray(u_ini, dtype=float)
         y_ini = np.asarray(y_ini, dtype=float)
         rebuild, error = 0.0, ""
-        finite = np.all(np.isfinite(u_ini)) and np.all(np.isfinite(y_ini))
+        finite = np.isfinite(u_ini).all() and np.isfinite(y_ini).all()
         if u_ini.ndim == 2 and y_ini.ndim == 2 and finite:
             if self.window:
                 self._record(u_ini, y_ini)
@@ -169,9 +173,31 @@ class OnlineDeePC:
         return sol
 
     def _rebuild(self, y_ini, r, full: bool) -> DeePC:
+        """The controller on this call's data (the artifact's columns, or the `select` nearest
+        ones, plus the window's when `full`), continuing the active set of the one in use.
+
+        The quadratic back-end does not start from scratch: on the artifact's columns plus the
+        window's it extends the artifact controller's factorizations (``extended``), on a new
+        selection it builds only what depends on the columns (``rebuilt``); other back-ends,
+        or where those do not apply, a new DeePC.
+        """
         data = self.data
         if self._selecting:
             data = nearest_columns(data, y_ini, r, self.select)
         if full:
             data = data.with_window(np.array(self._u), np.array(self._y))
-        return DeePC(data, self.config)
+        base, prev = self._base, self._ctrl
+        be, backend = base.backend, None
+        how = "rebuilt" if self._selecting else "extended" if full else None
+        if how is not None and hasattr(be, how):
+            with blas_limit(self.config.blas_threads):
+                backend = getattr(be, how)(replace(be.prob, data=data), prev.backend)
+        if backend is None:
+            ctrl = DeePC(data, self.config)
+            warm = getattr(ctrl.backend, "take_warm_start", None)
+            if warm is not None:
+                warm(prev.backend)
+            return ctrl
+        ctrl = copy.copy(base)  # the same configuration and weights, on the new data
+        ctrl.data, ctrl.backend = data, backend
+        return ctrl

@@ -97,7 +97,8 @@ def run_scenario(
         bags = ([series], [str(bag) if bag else "simulation"])
     data = build(sc, bags[0], bags[1], values, None if out is None else out / "hankel.npz")
     verdict = coverage_for(data, sc.reference(), frozen=sc.frozen(tracking=True))
-    if verdict is not None and verdict.both < COVERAGE_STOP:
+    # shovel space decides: in 4-DOF joint space also asks for the held posture (strict)
+    if verdict is not None and verdict.shovel < COVERAGE_STOP:
         raise ScenarioError(f"the data cannot serve this reference: {verdict.warning()}")
 
     def step(label):
