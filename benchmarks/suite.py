@@ -223,6 +223,8 @@ def main(argv=None) -> int:
         help="candidate Hankel window counts of the build (default: the chain's)",
     )
     p.add_argument("--hr-y", type=float, default=None, help="output Hankel ratio of the build")
+    p.add_argument("--smooth-outputs", type=float, default=None, metavar="HZ",
+                   help="zero-phase low-pass of the recorded outputs before the build")
     p.add_argument("--compare", action="store_true", help="also run ARX-MPC and PID")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--out", default=None, help="directory for suite.json/.md/.png")
@@ -242,6 +244,8 @@ def main(argv=None) -> int:
             sc = replace(sc, build={**sc.build, "auto_windows": wins})
         if args.hr_y:
             sc = replace(sc, build={**sc.build, "hr_y": args.hr_y})
+        if args.smooth_outputs:
+            sc = replace(sc, build={**sc.build, "smooth_outputs_hz": args.smooth_outputs})
         jobs.append({"index": i, "scenario": asdict(sc), "values": values,
                      "compare": args.compare})  # fmt: skip
     t0 = time.perf_counter()
