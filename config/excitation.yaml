@@ -1,14 +1,17 @@
 # Parameters of the `excitation` node (defaults; ros2 run deepc_ros excitation --ros-args
-# --params-file config/excitation.yaml). The signal follows thesis section 5.2.1 / Fig. 5.3:
-# a slowly changing offset (a target position wandering over the box), sines of slowly varying
-# frequency, a band-wide chirp and marginal low-pass noise, then a box guard, second-order
-# smoothing and the velocity limit. Units: rad, rad/s (m, m/s for the telescope), s, Hz.
-excitation:
+# --params-file config/excitation.yaml; under a namespace too: -r __ns:=/m545). Keys
+# /**/excitation (any namespace), strings quoted, doubles with a decimal point; a commented-out
+# array is unset (the default in its comment). `excitation --help` lists every parameter.
+# The signal follows thesis section 5.2.1 / Fig. 5.3: a slowly changing offset (a target
+# position wandering over the box), sines of slowly varying frequency, a band-wide chirp and
+# marginal low-pass noise, then a box guard, second-order smoothing and the velocity limit.
+# Units: rad, rad/s (m, m/s for the telescope), s, Hz.
+/**/excitation:
   ros__parameters:
-    joints: [boom, dipper]          # excited joints, in command order; 4-DOF: add telescope, shovel
-    command_format: joint_state     # or float64_multi_array (values in `joints` order)
+    joints: ["boom", "dipper"]      # excited joints, in command order; 4-DOF: add telescope, shovel
+    command_format: "joint_state"   # or float64_multi_array (values in `joints` order)
     rate: 20.0                      # commands per second on ROS time (publish_on: timer)
-    publish_on: timer               # joint_states: one command per new joint state (lockstep sim)
+    publish_on: "timer"             # joint_states: one command per new joint state (lockstep sim)
     duration: 60.0                  # s, ramps and the 1 s zero tail included
     ramp: 3.0                       # s ramp in and out
     seed: 0                         # same seed, same signal
@@ -38,6 +41,6 @@ excitation:
     # region: [4.5, 6.5, -0.5, 1.5]     # shovel x_min, x_max, z_min, z_max (m) to stay in
     stale_timeout: 0.5              # s; older joint states -> zero command
     exit_when_done: true            # the process ends when the excitation is over
-    topics.joint_states: joint_states
-    topics.shovel_position: shovel_position
-    topics.commands: joint_velocity_commands
+    topics.joint_states: "joint_states"
+    topics.shovel_position: "shovel_position"
+    topics.commands: "joint_velocity_commands"

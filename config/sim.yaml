@@ -1,10 +1,11 @@
 # Parameters of the m545_sim node (the pymunk M545 stand-in), with their defaults.
-# Use: m545_sim --ros-args --params-file config/sim.yaml
-# Doubles keep a decimal point (rclpy refuses 1 for a double parameter).
+# Use: m545_sim --ros-args --params-file config/sim.yaml   (under a namespace too: -r __ns:=/m545)
+# Read by ROS's own parser: keys /**/m545_sim (any namespace), doubles with a decimal point,
+# strings quoted. What each parameter means: `m545_sim --help`.
 # Frames: shovel_position and imu are in the cabin frame (x forward, z up, origin at the
 # chassis pitch axis). Nominal pose: shovel at (5.5, 0.5) m; the circle of radius 0.8 m about it
 # is inside the 2-DOF workspace (deepc_ros.sim.m545.RECOMMENDED_CIRCLE).
-m545_sim:
+/**/m545_sim:
   ros__parameters:
     # 2: boom and dipper move, telescope and shovel frozen at the values below; 4: all joints.
     dof: 2
@@ -12,9 +13,10 @@ m545_sim:
     # The thesis used shovel 0 deg for data and 45 deg (-0.785 here) for a shifted test.
     telescope_stroke: 0.8
     shovel_angle: 0.0
-    # Joint positions at start and reset [rad, rad, m, rad] (boom, dipper, telescope, shovel).
-    # Leave unset for the nominal pose; in 2-DOF the last two are the frozen values.
-    # initial_pose: [0.754, 0.026, 0.8, 0.0]
+    # Joint positions at start and reset [rad, rad, m, rad] (boom, dipper, telescope, shovel),
+    # e.g. [0.754, 0.026, 0.8, 0.0]; [] = the nominal pose. In 2-DOF the last two are the
+    # frozen values.
+    initial_pose: []
     # true: advance one 0.05 s period per received command (deterministic closed loops);
     # false: run free at real_time_factor.
     lockstep: false
@@ -37,6 +39,6 @@ m545_sim:
     watchdog_timeout: 0.25
     # Format of joint_velocity_commands: joint_state (sensor_msgs/JointState, by name) or
     # float64_multi_array (std_msgs/Float64MultiArray, boom, dipper, telescope, shovel).
-    command_format: joint_state
+    command_format: "joint_state"
     # frame_id of shovel_position and imu.
-    frame_id: cabin
+    frame_id: "cabin"

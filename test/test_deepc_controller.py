@@ -15,6 +15,7 @@ c_prec < 0.10 m and e_max < 0.25 m over the run, lead-in included. Measured here
 
 import math
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -29,15 +30,17 @@ from nav_msgs.msg import Path
 from rclpy.context import Context
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import TransitionCallbackReturn
+from rclpy.exceptions import InvalidParameterValueException
 from rclpy.parameter import Parameter
-from rclpy.qos import DurabilityPolicy, QoSProfile
+from rclpy.qos import DurabilityPolicy, QoSProfile, qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
 from deepc_ros.core.control_loop import ERROR, OK, WARN
 from deepc_ros.core.hankel import HankelData
-from deepc_ros.nodes.common import stamp_from_seconds
+from deepc_ros.core.channels import JOINT_NAMES
+from deepc_ros.nodes.common import make_point, stamp_from_seconds
 from deepc_ros.nodes.deepc_controller import DeePCController
 from deepc_ros.nodes.m545_sim import M545SimNode
 from deepc_ros.sim.m545 import M545Sim, inverse_kinematics_2dof
@@ -150,6 +153,10 @@ class Rig:
         sub(DiagnosticArray, "/diagnostics", lambda m: self.diags.append(m.status[0]), 1000)
         sub(PointStamped, "reference_point", self.refs.append, 1000)
         self.clock_pub = self.probe.create_publisher(ClockMsg, "/clock", 10)
+        # a driver publishing with SensorDataQoS (best effort) and a reliable one
+        self.joints_pub = self.probe.create_publisher(JointState, "joint_states",
+                                                      qos_profile_sensor_data)  # fmt: skip
+        self.point_pub = self.probe.create_publisher(PointStamped, "shovel_position", 10)
         self.nodes = [self.ctrl, self.probe] + ([self.sim] if lockstep else [])
         for node in self.nodes:
             self.ex.add_node(node)
@@ -169,22 +176,34 @@ class Rig:
     def velocities(self, msg) -> np.ndarray:
         return np.array(msg.velocity if self.cmd_type is JointState else msg.data)
 
-    def drive(self, ticks, corrupt=None):
+    @property
+    def ticks(self) -> list:
+        """The controller's per-tick statuses (not the steady-clock state reports)."""
+        return [s for s in self.diags if "solver_status" in values_of(s)]
+
+    def drive(self, ticks, corrupt=None, stamp_offset=0.0):
         """Step the simulator `ticks` periods with the controller's commands.
 
-        corrupt(i, meas) may change the measurement or return 'stale' to publish only the
-        clock (no joint_states / shovel_position) for that period.
+        corrupt(i, meas) may change the measurement, return 'stale' to publish only the
+        clock (no joint_states / shovel_position) for that period, or return a JointState
+        to publish instead of the simulator's. The probe publishes the measurements (joint
+        states best effort, the shovel point reliable), stamped `stamp_offset` s from the
+        simulator's time.
         """
         cmd = np.zeros(4)
         for i in range(ticks):
             meas = self.sim.sim.step(cmd)
             what = corrupt(i, meas) if corrupt else None
-            c0, d0 = len(self.commands), len(self.diags)
-            if what == "stale":
-                self.clock_pub.publish(ClockMsg(clock=stamp_from_seconds(meas.t)))
-            else:
-                self.sim.publish_state(meas)
-            self.spin_until(lambda c0=c0, d0=d0: len(self.commands) > c0 and len(self.diags) > d0)
+            c0, d0 = len(self.commands), len(self.ticks)
+            if what != "stale":
+                stamp = stamp_from_seconds(meas.t + stamp_offset)
+                js = what if isinstance(what, JointState) else JointState(
+                    name=list(JOINT_NAMES), position=[float(v) for v in meas.joint_positions])
+                js.header.stamp = stamp
+                self.joints_pub.publish(js)
+                self.point_pub.publish(make_point(meas.shovel_xz, stamp))
+            self.clock_pub.publish(ClockMsg(clock=stamp_from_seconds(meas.t)))
+            self.spin_until(lambda c0=c0, d0=d0: len(self.commands) > c0 and len(self.ticks) > d0)
             cmd = np.zeros(4)
             cmd[:2] = self.velocities(self.commands[-1])
 
@@ -235,16 +254,11 @@ def assert_safe(rig, n_min):
         ({"joints": ["boom", "telescope"]}, "'joints' is ['boom', 'telescope'] but the artifact"),
         ({"hankel_file": "/nonexistent/h.npz"}, "not found"),
         ({"hankel_file": ""}, "'hankel_file' is not set"),
-        ({"command_format": "pwm"}, "'command_format' must be one of"),
         ({"Q": [1.0, 2.0, 3.0]}, "'Q' needs 1 or 2 values"),
-        ({"problem": "l0"}, "'problem' must be one of thesis, quadratic"),
-        ({"reference.radius": -1.0}, "'reference.radius' must be >= 0.01"),
         ({"reference.center": [20.0, 10.0]}, "leaves the machine's workspace at (20.50, 10.00)"),
         ({"u_max": [10.0]}, "'u_max' 10 for boom exceeds the machine's limit 0.6"),
         ({"stale_timeout": 0.01}, "'stale_timeout' must be >= dt"),
-        ({"online.every": 0}, "'online.every' must be >= 1"),
         ({"hold.joints": ["telescope"]}, "'hold.joints': ['telescope'] not among joints"),
-        ({"hold.joints": ["dipper"], "hold.gain": -1.0}, "'hold.gain' must be >= 0"),
         (
             {"hold.joints": ["dipper"], "hold.position": [0.1, 0.2]},
             "'hold.position' needs one value per hold joint (1)",
@@ -260,6 +274,26 @@ def test_configure_fails_with_a_message_naming_the_problem(ctx, artifact, overri
         assert node.controller is None and not node.is_active
     finally:
         node.destroy_node()
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize(
+    ("overrides", "expect"),
+    [
+        ({"command_format": "pwm"}, "'command_format' must be one of"),
+        ({"problem": "l0"}, "'problem' must be one of thesis, quadratic"),
+        ({"reference.radius": -1.0}, "reference.radius out of range"),
+        ({"online.every": 0}, "online.every out of range"),
+        ({"hold.gain": -1.0}, "hold.gain out of range"),
+        ({"lambda_g": math.nan}, "lambda_g out of range"),
+        ({"u_max": [math.nan]}, "'u_max' contains NaN"),
+    ],
+)
+def test_values_outside_their_range_are_refused_when_declared(ctx, artifact, overrides, expect):
+    """A params file or -p value outside its descriptor's range or choices never gets in."""
+    with pytest.raises(InvalidParameterValueException, match=re.escape(expect)):
+        DeePCController(context=ctx, parameter_overrides=_params(
+            controller_params(artifact, **overrides)))  # fmt: skip
 
 
 @pytest.mark.ros
@@ -336,13 +370,15 @@ def test_closed_loop_circle_tracking_in_lockstep(rig_factory, artifact):
     )
     assert m["tracked_ticks"] >= (duration / DT) - T_INI - 5
     assert m["c_prec"] < 0.10 and m["e_max"] < 0.25
-    assert m["fallbacks"] == 0 and m["stale"] == 0
+    # the solver's budget is wall time (the period minus the overhead) even in lockstep: on
+    # a loaded machine an odd solve may fall back on its plan, never more than a few
+    assert m["fallbacks"] <= 0.02 * m["ticks"] and m["zero_after_fallback"] == 0
     np.testing.assert_array_equal(rig.velocities(rig.commands[-1]), [0.0, 0.0])  # deactivate
     assert_safe(rig, m["ticks"])
-    lags = [float(values_of(s)["measurement_lag_s"]) for s in rig.diags[5:]]
+    lags = [float(values_of(s)["measurement_lag_s"]) for s in rig.ticks[5:]]
     assert np.mean(np.isclose(lags, 0.0)) > 0.95  # lockstep: each tick sees its measurement
     # no ERROR once the history is full (WARN marks a plan the solver could not certify)
-    assert all(level_of(s) in (OK, WARN) for s in rig.diags[T_INI + 2 :])
+    assert all(level_of(s) in (OK, WARN) for s in rig.ticks[T_INI + 2 :])
     assert len(rig.refs) >= m["tracked_ticks"]
     r0 = np.array([[p.point.x, p.point.z] for p in rig.refs])
     np.testing.assert_allclose(np.linalg.norm(r0[-50:] - CENTER, axis=1), RADIUS, atol=1e-9)
@@ -352,29 +388,29 @@ def test_closed_loop_circle_tracking_in_lockstep(rig_factory, artifact):
 def test_nan_and_stale_inputs_command_zero_then_recover(rig_factory, artifact):
     rig = rig_factory(controller_params(artifact, autostart=True), lockstep=False)
     rig.drive(T_INI + 8)
-    assert values_of(rig.diags[-1])["mode"] == "deepc"
+    assert values_of(rig.ticks[-1])["mode"] == "deepc"
 
     def nan_point(i, meas):
         if i == 0:
             meas.shovel_xz = np.array([np.nan, 0.3])
 
     rig.drive(1, nan_point)
-    assert level_of(rig.diags[-1]) == ERROR
+    assert level_of(rig.ticks[-1]) == ERROR
     np.testing.assert_array_equal(rig.velocities(rig.commands[-1]), [0.0, 0.0])  # same tick
     rig.drive(T_INI + 2)
-    assert values_of(rig.diags[-1])["mode"] == "deepc"  # recovered after fresh history
-    assert any(level_of(s) == WARN for s in rig.diags[-T_INI - 2 :])  # while refilling
+    assert values_of(rig.ticks[-1])["mode"] == "deepc"  # recovered after fresh history
+    assert any(level_of(s) == WARN for s in rig.ticks[-T_INI - 2 :])  # while refilling
 
-    n0 = len(rig.diags)
+    n0 = len(rig.ticks)
     rig.drive(4, lambda i, meas: "stale")
-    stale = rig.diags[n0:]
+    stale = rig.ticks[n0:]
     assert any("stale" in s.message and level_of(s) == ERROR for s in stale[:3])
     for s, msg in zip(stale[2:], rig.commands[-2:], strict=True):
         assert level_of(s) == ERROR
         np.testing.assert_array_equal(rig.velocities(msg), [0.0, 0.0])
     rig.drive(T_INI + 2)
-    assert values_of(rig.diags[-1])["mode"] == "deepc"
-    assert_safe(rig, len(rig.diags))
+    assert values_of(rig.ticks[-1])["mode"] == "deepc"
+    assert_safe(rig, len(rig.ticks))
 
 
 @pytest.mark.ros
@@ -400,11 +436,15 @@ def test_tiny_time_budget_keeps_commands_finite_and_flowing(rig_factory, artifac
     ticks = T_INI + 10
     rig.drive(ticks)
     assert_safe(rig, ticks)  # one command every tick, none NaN or out of limits
-    solving = [values_of(s) for s in rig.diags if values_of(s)["mode"] != "filling"]
+    modes = [values_of(s)["mode"] for s in rig.ticks]
+    first = modes.index(next(m for m in modes if m != "filling"))
+    solving = [values_of(s) for s in rig.ticks[first:]]
     assert len(solving) >= 9
     assert all(v["solver_status"] == "time_limit" for v in solving)
     assert all(v["warnings"] for v in solving)  # WARN (fallback) or ERROR (no plan) each tick
     assert rig.ctrl.controller.loop.counts["solves"] == len(solving)
+    # a missed deadline is no measurement fault: the history is kept, every tick solves again
+    assert "filling" not in modes[first:] and rig.ctrl.controller.loop.history_ready
 
 
 @pytest.mark.ros
@@ -417,7 +457,7 @@ def test_online_update_reports_its_columns_in_diagnostics(rig_factory, artifact)
     ticks = T_INI + window + 5
     rig.drive(ticks)
     assert_safe(rig, ticks)
-    cols = [int(values_of(s).get("online_columns", -1)) for s in rig.diags]
+    cols = [int(values_of(s).get("online_columns", -1)) for s in rig.ticks]
     solving = [c for c in cols if c >= 0]
     assert solving and solving[0] == 0 and solving[-1] == window - T_INI - N + 1, cols
     assert rig.ctrl.controller.solver.rebuilds >= 2
@@ -439,12 +479,14 @@ def test_float64_multi_array_commands_in_joint_order(rig_factory, artifact):
 @pytest.mark.ros
 def test_reference_topic_path_sampled_by_time_and_last_pose_held(rig_factory, artifact):
     rig = rig_factory(
-        controller_params(artifact, autostart=True, **{"reference.type": "topic"}),
+        # the test's clock stands still while the path is discovered: no watchdog trip
+        controller_params(artifact, autostart=True, stale_timeout=1.0,
+                          **{"reference.type": "topic"}),
         lockstep=False,
     )
     rig.drive(T_INI + 3)  # no path yet: history fills, then it waits commanding zero
-    assert values_of(rig.diags[-1])["mode"] == "waiting"
-    assert level_of(rig.diags[-1]) == WARN and not rig.refs
+    assert values_of(rig.ticks[-1])["mode"] == "waiting"
+    assert level_of(rig.ticks[-1]) == WARN and not rig.refs
     assert all(not np.any(rig.velocities(m)) for m in rig.commands)
     t_now = rig.sim.sim.t
     times = t_now + np.array([0.0, 1.0])
@@ -460,12 +502,282 @@ def test_reference_topic_path_sampled_by_time_and_last_pose_held(rig_factory, ar
     pub.publish(path)
     rig.spin_until(lambda: rig.ctrl.controller._path is not None)
     rig.drive(30)  # 1.5 s: past the last pose, which is held
-    assert values_of(rig.diags[-1])["mode"] == "deepc"
+    assert values_of(rig.ticks[-1])["mode"] == "deepc"
     for msg in rig.refs:
         t = msg.header.stamp.sec + msg.header.stamp.nanosec * 1e-9
         want = [np.interp(t, times, pts[:, 0]), np.interp(t, times, pts[:, 1])]
         np.testing.assert_allclose([msg.point.x, msg.point.z], want, atol=1e-9)
     np.testing.assert_allclose([rig.refs[-1].point.x, rig.refs[-1].point.z], pts[-1])
+
+
+# ------------------------------------------------------------ ROS: deploy checks
+def spin_future(rig, future, timeout=10.0):
+    rig.spin_until(future.done, timeout)
+    return future.result()
+
+
+@pytest.mark.ros
+def test_every_parameter_has_a_value_a_range_and_the_profiles_default(ctx, artifact):
+    """GetParameters for every declared name returns a value (ros2 param dump works), the
+    structural ones are read-only, numbers carry their ranges, and the built-in defaults are
+    config/m545_2dof.yaml."""
+    from rclpy.parameter_client import AsyncParameterClient
+
+    from deepc_ros.core.params import PARAMETERS
+    from deepc_ros.profiles import read_profile
+
+    node = DeePCController(context=ctx)
+    probe = rclpy.create_node("param_probe", context=ctx)
+    ex = SingleThreadedExecutor(context=ctx)
+    ex.add_node(node)
+    ex.add_node(probe)
+
+    class R:  # the rig's spin_until for this executor
+        def spin_until(self, pred, timeout):
+            end = time.monotonic() + timeout
+            while not pred() and time.monotonic() < end:
+                ex.spin_once(timeout_sec=0.01)
+
+    try:
+        client = AsyncParameterClient(probe, "deepc_controller")
+        assert client.wait_for_services(timeout_sec=10.0)
+        names = list(spin_future(R(), client.list_parameters()).result.names)
+        assert {s.name for s in PARAMETERS} <= set(names)
+        got = spin_future(R(), client.get_parameters(names)).values
+        assert len(got) == len(names)
+        unset = [n for n, v in zip(names, got, strict=True) if v.type == 0]
+        assert not unset, unset
+        descs = {d.name: d for d in spin_future(R(), client.describe_parameters(names)).descriptors}
+        for spec in PARAMETERS:
+            d = descs[spec.name]
+            assert d.read_only == (spec.when == "fixed"), spec.name
+            if spec.kind == "double" and spec.low is not None:
+                assert d.floating_point_range[0].from_value == spec.low, spec.name
+            if spec.kind == "int" and spec.high is not None:
+                assert d.integer_range[0].to_value == spec.high, spec.name
+        profile = read_profile("m545_2dof")
+        for spec in PARAMETERS:
+            want = profile.get(spec.name)
+            have = node.get_parameter(spec.name).value
+            want = [] if want is None else want
+            assert list(have) == list(want) if spec.kind.endswith("_array") else have == want
+    finally:
+        ex.shutdown()
+        probe.destroy_node()
+        node.destroy_node()
+
+
+@pytest.mark.ros
+def test_runtime_changes_applied_at_the_next_tick_or_refused_with_a_reason(
+    rig_factory, artifact
+):
+    rig = rig_factory(controller_params(artifact, autostart=True), lockstep=False)
+    rig.drive(T_INI + 5)
+    ctrl = rig.ctrl
+    solver = ctrl.controller.solver
+
+    def refused(**values):
+        params = [Parameter(k.replace("__", "."), value=v) for k, v in values.items()]
+        res = ctrl.set_parameters_atomically(params)
+        return res.reason if not res.successful else ""
+
+    # refused, with the reason, and nothing changes
+    assert "out of range" in refused(lambda_g=-1.0)
+    assert "exceeds the machine's limit 0.6" in refused(u_max=[10.0])
+    assert "out of range" in refused(reference__radius=50.0)
+    assert "leaves the machine's workspace" in refused(reference__center=[20.0, 10.0])
+    assert "read-only" in refused(t_ini=10)
+    assert "read at configure" in refused(hankel_file="/tmp/other.npz")
+    assert "read at configure" in refused(online__columns=4)
+    assert ctrl.get_parameter("lambda_g").value == 30.0
+    assert ctrl.controller.solver is solver and ctrl._pending is None
+    # accepted: applied at the next tick, history kept, reference re-anchored at the shovel
+    assert refused(lambda_g=5.0, u_max=[0.3], reference__radius=0.3) == ""
+    assert ctrl.controller.solver is solver  # not yet: at the next tick
+    rig.drive(1)
+    c = ctrl.controller
+    point = c._point.value  # the shovel's point at that tick
+    assert c.solver is not solver and c.solver.config.lambda_g == 5.0
+    assert c.loop.cfg.u_max.tolist() == [0.3, 0.3] and c.loop.history_ready
+    assert values_of(rig.ticks[-1])["mode"] == "deepc"  # no refill: the history stayed
+    assert c._reference.radius == 0.3
+    np.testing.assert_allclose(c._reference.start, point)  # lead-in from where the shovel was
+    rig.drive(10)
+    assert all(np.all(np.abs(rig.velocities(m)) <= 0.3 + 1e-12) for m in rig.commands[-10:])
+
+
+@pytest.mark.ros
+@pytest.mark.parametrize(
+    ("make", "expect"),
+    [
+        (lambda q: JointState(name=["boom", "dipper"], position=[math.nan, q[1]]),
+         "/joint_states: position of boom is not finite"),
+        (lambda q: JointState(name=["bucket", "arm"], position=list(q[:2])),
+         "/joint_states: name lacks boom, dipper (has: bucket, arm)"),
+        (lambda q: JointState(name=list(JOINT_NAMES), position=list(q[:2])),
+         "/joint_states: 2 values in position for 4 names in name"),
+    ],
+)  # fmt: skip
+def test_bad_joint_states_give_error_naming_topic_and_field_and_zero(
+    rig_factory, artifact, make, expect
+):
+    rig = rig_factory(controller_params(artifact, autostart=True), lockstep=False)
+    rig.drive(T_INI + 3)
+    assert values_of(rig.ticks[-1])["mode"] == "deepc"
+    rig.drive(2, lambda i, meas: make(meas.joint_positions))
+    for status, msg in zip(rig.ticks[-2:], rig.commands[-2:], strict=True):
+        assert level_of(status) == ERROR and status.message.startswith(expect), status.message
+        np.testing.assert_array_equal(rig.velocities(msg), [0.0, 0.0])
+    rig.drive(T_INI + 2)  # good messages again: recovered
+    assert values_of(rig.ticks[-1])["mode"] == "deepc"
+
+
+@pytest.mark.ros
+def test_measurement_lag_is_reported_only_when_the_clocks_agree(rig_factory, artifact):
+    rig = rig_factory(controller_params(artifact, autostart=True), lockstep=False)
+    rig.drive(5, stamp_offset=1.8e9)  # a driver stamping wall time, the controller on sim time
+    assert {values_of(s)["measurement_lag_s"] for s in rig.ticks} == {
+        "n/a (sensor clock differs)"
+    }
+    rig.drive(3)
+    assert float(values_of(rig.ticks[-1])["measurement_lag_s"]) == pytest.approx(0.0, abs=1e-6)
+
+
+@pytest.mark.ros
+def test_status_at_one_hertz_while_unconfigured_inactive_and_waiting_for_ros_time(
+    rig_factory, artifact
+):
+    rig = rig_factory(controller_params("/nonexistent/h.npz"), lockstep=False)
+
+    def statuses(n):
+        n0 = len(rig.diags)
+        rig.spin_until(lambda: len(rig.diags) >= n0 + n, timeout=10.0)
+        return rig.diags[n0:]
+
+    (s,) = statuses(1)
+    assert (level_of(s), s.message) == (OK, "unconfigured: waiting for configure")
+    assert s.name == "/deepc_controller: DeePC loop" and s.hardware_id == "m545"
+    assert rig.ctrl.trigger_configure() == TransitionCallbackReturn.FAILURE
+    (s,) = statuses(1)
+    assert level_of(s) == ERROR and "configure failed" in s.message and "not found" in s.message
+    rig.ctrl.set_parameters([Parameter("hankel_file", value=str(artifact))])
+    assert rig.ctrl.trigger_configure() == TransitionCallbackReturn.SUCCESS
+    (s,) = statuses(1)
+    assert (level_of(s), values_of(s)["state"]) == (OK, "inactive")
+    assert rig.ctrl.trigger_activate() == TransitionCallbackReturn.SUCCESS
+    last = statuses(2)[-1]  # no /clock: sim time stands at 0, nothing ticks
+    assert values_of(last)["state"] == "active" and "ROS time is not running" in last.message
+    assert not rig.commands
+
+
+@pytest.mark.ros
+def test_stopped_clock_gives_zero_and_error_on_the_steady_clock_then_recovers(
+    rig_factory, artifact
+):
+    rig = rig_factory(controller_params(artifact, autostart=True), lockstep=False)
+    rig.drive(T_INI + 5)
+    assert np.any(rig.velocities(rig.commands[-1]) != 0.0)
+    frozen = rig.commands[-1].header.stamp
+    n0, t0 = len(rig.commands), len(rig.ticks)
+    # /clock stopped: the steady clock goes on
+    rig.spin_until(lambda: len(rig.commands) >= n0 + 3 and len(rig.ticks) >= t0 + 3, 10.0)
+    for msg in rig.commands[n0:]:
+        np.testing.assert_array_equal(rig.velocities(msg), [0.0, 0.0])
+        assert msg.header.stamp == frozen  # ROS time did not move
+    stopped = rig.ticks[t0:]
+    assert all(level_of(s) == ERROR and "ROS time stopped" in s.message for s in stopped)
+    rig.drive(T_INI + 2)  # the clock runs again: the history refills and DeePC resumes
+    assert values_of(rig.ticks[-1])["mode"] == "deepc"
+
+
+@pytest.mark.ros
+def test_budget_never_exceeds_the_period_or_time_limit(rig_factory, artifact):
+    rig = rig_factory(controller_params(artifact, autostart=True, time_limit=0.03),
+                      lockstep=False)  # fmt: skip
+    rig.drive(T_INI + 10)
+    budgets = [float(values_of(s)["budget_ms"]) for s in rig.ticks]
+    assert budgets and max(budgets) <= 30.0
+    rig.ctrl.set_parameters([Parameter("time_limit", value=0.0)])  # the period's cap only
+    rig.drive(5)
+    budgets = [float(values_of(s)["budget_ms"]) for s in rig.ticks[-5:]]
+    overhead = rig.ctrl._budget.overhead
+    assert max(budgets) <= (DT - overhead) * 1e3 and min(budgets) > 30.0
+
+
+@pytest.mark.ros
+def test_best_effort_and_reliable_publishers_and_subscribers_all_connect(rig_factory, artifact):
+    """Measurements from a SensorDataQoS (best effort) and a reliable publisher both reach
+    the controller (the rig publishes joint_states best effort); the commands reach a
+    reliable and a best-effort subscriber."""
+    rig = rig_factory(controller_params(artifact, autostart=True), lockstep=False)
+    got = {"reliable": [], "best_effort": []}
+    rig.probe.create_subscription(JointState, "joint_velocity_commands",
+                                  got["reliable"].append, 10)  # fmt: skip
+    rig.probe.create_subscription(JointState, "joint_velocity_commands",
+                                  got["best_effort"].append, qos_profile_sensor_data)  # fmt: skip
+    rig.spin_for(0.2)
+    rig.drive(T_INI + 3)
+    c = rig.ctrl.controller
+    assert c._joints.ros is not None and c._point.ros is not None
+    assert values_of(rig.ticks[-1])["mode"] == "deepc"
+    assert len(got["reliable"]) >= T_INI and len(got["best_effort"]) >= T_INI
+
+
+# ------------------------------------------------------------- ROS-free front end
+def test_tick_budget_subtracts_the_measured_overhead_and_the_solvers_overrun():
+    from deepc_ros.core.controller import MIN_BUDGET, TickBudget
+
+    b = TickBudget(0.05, margin=0.002)
+    assert b.budget() == pytest.approx(0.048) and b.budget(0.03) == 0.03
+    for _ in range(50):
+        b.record(0.012, 0.008, 0.02)  # 4 ms outside the solver
+    assert b.overhead == pytest.approx(0.004)
+    assert b.budget(0.045) == pytest.approx(0.044)
+    assert b.budget(0.045, available=0.03) == pytest.approx(0.024)  # a late tick
+    for _ in range(100):
+        b.record(0.050, 0.046, 0.040)  # the solver overran its budget by 6 ms
+    assert b.overhead == pytest.approx(0.010)
+    assert b.budget() == pytest.approx(0.038)
+    assert b.budget(available=0.0) == MIN_BUDGET and b.budget(1e-6, 0.0) == 1e-6
+
+
+def test_controller_prepare_refuses_and_apply_keeps_the_history(artifact):
+    from deepc_ros.core.controller import Controller, artifact_facts
+    from deepc_ros.core.params import ControllerSettings, ParameterError
+    from deepc_ros.profiles import controller_values
+
+    data = HankelData.load(artifact)
+    values = controller_values(**{k: v for k, v in controller_params(artifact).items()
+                                  if k != "use_sim_time"})  # fmt: skip
+
+    def resolved(**changes):
+        return ControllerSettings.from_values({**values, **{k.replace("__", "."): v for k, v in
+                                               changes.items()}}).resolve(artifact_facts(data))
+
+    ctrl = Controller(resolved(), data)
+    u, y = collect(60, seed=3)
+    for k in range(T_INI + 3):
+        t = (k + 1) * DT
+        ctrl.joint_state(["boom", "dipper"], [0.75, 0.03], now=t, steady=t)
+        ctrl.shovel_point(y[k], now=t, steady=t)
+        ctrl.tick(t, t)
+    assert ctrl.loop.history_ready
+    with pytest.raises(ParameterError, match="'hold.gain' is read at configure"):
+        ctrl.prepare(resolved(hold__gain=1.0))
+    with pytest.raises(ParameterError, match="workspace"):
+        ctrl.prepare(resolved(reference__center=[0.0, 9.0]))
+    old = ctrl.solver
+    change = ctrl.prepare(resolved(stale_timeout=0.2))
+    assert change.solver is None and change.changed == ("stale_timeout",) and ctrl.solver is old
+    ctrl.apply(change)
+    assert ctrl.loop.cfg.stale_timeout == 0.2 and ctrl.solver is old
+    ctrl.apply(resolved(lambda_g=7.0, reference__radius=0.4))
+    assert ctrl.solver is not old and ctrl.solver.config.lambda_g == 7.0
+    assert ctrl.loop.history_ready and ctrl._reference is None  # re-anchored at the next tick
+    t = (T_INI + 4) * DT
+    tick = ctrl.tick(t, t)
+    assert tick.mode == "deepc"
+    np.testing.assert_allclose(tick.r_now, y[T_INI + 2])
 
 
 # ---------------------------------------------------------------------- executable

@@ -8,11 +8,18 @@ ROS-free loop (deepc_ros.experiment) does the same with the simulator's measurem
 two run the same code: measurement checks, staleness on both clocks, the reference (a circle
 anchored at the shovel's position when the loop starts, or a timed path), the horizon, the
 ControlLoop decision and the diagnostics values.
+
+Runtime parameter changes go through `Controller.prepare` (checks the new settings and
+builds what they need, without touching the running loop) and `Controller.apply` (swaps it
+in between two ticks, keeping the measurement history). `TickBudget` turns the period and
+the measured per-tick overhead into the solver's time for each tick.
 """
 
 from __future__ import annotations
 
+import inspect
 import math
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -23,7 +30,7 @@ from deepc_ros.core.deepc import DeePC, DeePCConfig
 from deepc_ros.core.hankel import HankelData
 from deepc_ros.core.kinematics import workspace_problem
 from deepc_ros.core.online import OnlineDeePC
-from deepc_ros.core.params import ParameterError, Resolved
+from deepc_ros.core.params import SPECS, ParameterError, Resolved
 from deepc_ros.core.reference import CircleReference, TimedPath, output_horizon
 
 #: A measurement stamp further than this from the controller's clock [s] is taken to be on
@@ -32,6 +39,9 @@ from deepc_ros.core.reference import CircleReference, TimedPath, output_horizon
 CLOCKS_AGREE = 10.0
 #: Seconds without a first measurement after activation before the wait becomes a WARN.
 FIRST_MEASUREMENT_WARN = 2.0
+#: The least solver time a tick is given [s]: below it the solve returns 'time_limit' at
+#: once and the loop falls back on its plan.
+MIN_BUDGET = 5e-4
 
 
 @dataclass
@@ -99,6 +109,124 @@ def check_reference(resolved: Resolved) -> None:
         raise ParameterError(f"parameters 'reference.*': the circle {problem}")
 
 
+class TickBudget:
+    """The solver's time per tick: min(time_limit, time to the next tick - overhead - margin).
+
+    The overhead is what a tick spends outside the solver (inputs, reference, loop, publish)
+    plus what the solver overran the budget it was given, measured every tick; the estimate
+    is a high quantile over the last `window` ticks, so a solver that does not stop in time
+    shortens its own next budgets. `margin` covers the jitter of the timer's wake-up.
+    """
+
+    def __init__(self, period: float, *, margin: float | None = None, window: int = 100,
+                 quantile: float = 0.95):  # fmt: skip
+        self.period = float(period)
+        self.margin = max(2e-3, 0.05 * self.period) if margin is None else float(margin)
+        self.quantile = float(quantile)
+        self._overheads: deque = deque(maxlen=int(window))
+        self._estimate = 0.0
+
+    @property
+    def overhead(self) -> float:
+        """The current estimate of the per-tick overhead [s]."""
+        return self._estimate
+
+    def budget(self, time_limit: float | None = None, available: float | None = None) -> float:
+        """Seconds the solver may use this tick; `available`: time until the next tick if
+        known (a late tick has less), else one period. Never more than what is left."""
+        avail = self.period if available is None else min(float(available), self.period)
+        b = max(avail - self._estimate - self.margin, MIN_BUDGET)
+        return min(b, float(time_limit)) if time_limit else b
+
+    def record(self, tick_seconds: float, solve_seconds: float = 0.0,
+               budget: float | None = None) -> None:  # fmt: skip
+        """One tick's measurement: its whole time, the solver's part, the budget it had."""
+        solve = solve_seconds if math.isfinite(solve_seconds) else 0.0
+        over = max(tick_seconds - solve, 0.0)
+        if budget is not None:
+            over += max(solve - budget, 0.0)
+        self._overheads.append(over)
+        self._estimate = float(np.quantile(self._overheads, self.quantile))
+
+
+class _Budgeted:
+    """The solver as the loop sees it: each solve gets the tick's time limit (if the solver
+    takes one; baselines without the keyword run as they are)."""
+
+    def __init__(self, solver):
+        self.solver = solver
+        self.time_limit: float | None = None
+        try:
+            params = inspect.signature(solver.solve).parameters
+            self._takes_limit = "time_limit" in params
+        except (TypeError, ValueError, AttributeError):
+            self._takes_limit = False
+
+    def solve(self, u_ini, y_ini, r, **kwargs):
+        if self._takes_limit and self.time_limit is not None:
+            kwargs["time_limit"] = self.time_limit
+        return self.solver.solve(u_ini, y_ini, r, **kwargs)
+
+    def reset(self):
+        reset = getattr(self.solver, "reset", None)
+        if callable(reset):
+            reset()
+
+
+@dataclass(frozen=True)
+class Change:
+    """A checked runtime change, ready to be swapped in (`Controller.prepare`)."""
+
+    resolved: Resolved
+    loop_config: LoopConfig
+    solver: object = None  #: a new solver, or None to keep the one in use
+    reanchor: bool = False  #: the reference changed: lead-in anew from the shovel's point
+    changed: tuple[str, ...] = ()  #: names of the parameters that changed
+
+
+def loop_config_of(resolved: Resolved) -> LoopConfig:
+    """The ControlLoop configuration of these settings."""
+    s = resolved.settings
+    hold = resolved.hold()
+    lo, hi = resolved.velocity_limits()
+    return LoopConfig(
+        m=resolved.m,
+        p=resolved.p,
+        t_ini=resolved.t_ini,
+        n=resolved.n,
+        dt=resolved.dt,
+        u_min=lo,
+        u_max=hi,
+        stale_timeout=float(s["stale_timeout"]),
+        max_fallback_ticks=int(s["max_fallback_ticks"]),
+        pairing=resolved.pairing,
+        max_tracking_error=float(s["max_tracking_error"]) or math.inf,
+        hold=None
+        if hold is None
+        else JointHold(
+            inputs=tuple(resolved.joints.index(j) for j in hold.joints),
+            gain=hold.gain,
+            max_rate=hold.max_rate,
+            position=hold.position,
+        ),
+    )
+
+
+def _solver_fields(resolved: Resolved) -> dict:
+    """The DeePCConfig fields that need a new solver when they change (not time_limit,
+    which every call gets anew)."""
+    fields = resolved.deepc_fields()
+    fields.pop("time_limit", None)
+    return fields
+
+
+def _same(a, b) -> bool:
+    """Equal values (numbers, strings, and sequences of them of any container type)."""
+    if a is None or b is None:
+        return a is b
+    return bool(np.array_equal(np.asarray(a), np.asarray(b)))
+
+
 class Controller:
     """One controller instance: solver, loop, reference and input bookkeeping.
 
@@ -110,49 +238,29 @@ class Controller:
         check_reference(resolved)
         self.resolved = resolved
         self.data = data
-        s = resolved.settings
+        self._injected = solver is not None
         self.solver = build_solver(resolved, data) if solver is None else solver
-        hold = resolved.hold()
-        lo, hi = resolved.velocity_limits()
-        self.loop_config = LoopConfig(
-            m=resolved.m,
-            p=resolved.p,
-            t_ini=resolved.t_ini,
-            n=resolved.n,
-            dt=resolved.dt,
-            u_min=lo,
-            u_max=hi,
-            stale_timeout=float(s["stale_timeout"]),
-            max_fallback_ticks=int(s["max_fallback_ticks"]),
-            pairing=resolved.pairing,
-            max_tracking_error=float(s["max_tracking_error"]) or math.inf,
-            hold=None
-            if hold is None
-            else JointHold(
-                inputs=tuple(resolved.joints.index(j) for j in hold.joints),
-                gain=hold.gain,
-                max_rate=hold.max_rate,
-                position=hold.position,
-            ),
-        )
+        self._budgeted = _Budgeted(self.solver)
+        self.loop_config = loop_config_of(resolved)
         self._joint_index = [JOINT_NAMES.index(j) for j in resolved.joints]
         #: joints whose positions the loop needs: inputs (hold) and joint outputs
         self._needed = sorted(
             set(resolved.joints) | {o for o in resolved.outputs if o in JOINT_NAMES},
             key=JOINT_NAMES.index,
         )
-        self.loop = ControlLoop(self.solver, self.loop_config)
+        self.loop = ControlLoop(self._budgeted, self.loop_config)
         self._path: TimedPath | None = None
         self.start(0.0, 0.0)
 
     # ------------------------------------------------------------------ lifecycle
     def start(self, now: float, steady: float) -> None:
         """A fresh run: empty history, the reference anchored anew, statistics cleared."""
-        self.loop = ControlLoop(self.solver, self.loop_config)
+        self.loop = ControlLoop(self._budgeted, self.loop_config)
         self.loop.reset()  # the solver must not warm-start from a previous run
         self._joints = _Input(np.full(len(JOINT_NAMES), np.nan))
         self._point = _Input(np.full(2, np.nan))
         self._fault = ""
+        self._fault_topic = ""
         self._reference = None
         self._started = (now, steady)
 
@@ -164,44 +272,110 @@ class Controller:
     def zero(self) -> np.ndarray:
         return self.loop.zero
 
+    # ------------------------------------------------------------- runtime changes
+    def prepare(self, resolved: Resolved) -> Change:
+        """Check new settings for this running controller and build what they need (a new
+        solver when weights, limits or solver settings change), without touching the loop;
+        ParameterError naming the problem (a parameter that changes at configure only, a
+        reference outside the workspace, a weight the solver refuses)."""
+        old = self.resolved.settings
+        changed = tuple(
+            name for name, spec in SPECS.items()
+            if not _same(old[name], resolved.settings[name])
+        )  # fmt: skip
+        for name in changed:
+            if SPECS[name].when != "runtime":
+                raise ParameterError(
+                    f"parameter '{name}' is read at configure: deactivate and clean up the "
+                    "controller to change it"
+                )
+        for name in ("joints", "outputs", "t_ini", "n", "dt", "pairing"):
+            if getattr(resolved, name) != getattr(self.resolved, name):
+                raise ParameterError(f"parameter '{name}' is read at configure")
+        check_reference(resolved)
+        loop_config = loop_config_of(resolved)
+        solver = None
+        old_fields, new_fields = _solver_fields(self.resolved), _solver_fields(resolved)
+        if any(not _same(old_fields[k], new_fields[k]) for k in new_fields):
+            if self._injected:
+                raise ParameterError(
+                    "this controller runs an injected solver: its weights and limits cannot "
+                    "change at runtime"
+                )
+            try:
+                solver = build_solver(resolved, self.data)
+            except ValueError as exc:
+                raise ParameterError(f"new settings refused by the solver: {exc}") from None
+        s, t = resolved.settings, old
+        reanchor = any(
+            not _same(s[k], t[k]) for k in SPECS if k.startswith("reference.")
+        )  # fmt: skip
+        return Change(resolved, loop_config, solver, reanchor, changed)
+
+    def apply(self, change: Change | Resolved) -> Change:
+        """Swap a prepared change in (between two ticks): the measurement history and the
+        last plan stay (commands are clipped to the new limits), a reference change starts
+        a new lead-in from the shovel's current point. A Resolved is prepared first."""
+        if isinstance(change, Resolved):
+            change = self.prepare(change)
+        if change.solver is not None:
+            self.solver = change.solver
+            self._budgeted.solver = change.solver
+            self._budgeted.reset()
+        self.resolved = change.resolved
+        self.loop_config = change.loop_config
+        self.loop.cfg = change.loop_config
+        if change.reanchor:
+            self._reference = None
+        return change
+
     # ---------------------------------------------------------------------- inputs
-    def joint_state(self, names, positions, *, now, steady, stamp=math.nan) -> str:
-        """Take a joint_states message; returns '' or the problem (also reported at the next
-        tick as ERROR with a zero command): missing joints, lengths, non-finite values."""
+    def joint_state(self, names, positions, *, now, steady, stamp=math.nan,
+                    topic: str = "joint_states") -> str:  # fmt: skip
+        """Take a joint_states message; returns '' or the problem, naming `topic` and the
+        field (also reported at every tick until a good message arrives, as ERROR with a
+        zero command): missing joints, lengths, non-finite values of the joints it needs."""
         names, positions = list(names), list(positions)
         problem = ""
         if len(positions) != len(names):
-            problem = f"{len(names)} names but {len(positions)} positions"
+            problem = f"{len(positions)} values in position for {len(names)} names in name"
         else:
             index = {n: i for i, n in enumerate(names)}
             missing = [j for j in self._needed if j not in index]
             if missing:
-                problem = f"no position for {', '.join(missing)}"
+                problem = f"name lacks {', '.join(missing)} (has: {', '.join(names) or 'none'})"
             else:
                 values = np.array([positions[index[j]] for j in self._needed], dtype=float)
                 bad = [j for j, v in zip(self._needed, values, strict=True) if not np.isfinite(v)]
                 if bad:
-                    problem = f"non-finite position of {', '.join(bad)}"
+                    problem = f"position of {', '.join(bad)} is not finite"
         if problem:
-            self._fault = f"joint_states: {problem}"
+            self._fault = f"{topic}: {problem}"
+            self._fault_topic = "joint_states"
             return self._fault
         q = np.full(len(JOINT_NAMES), np.nan)
         for name, value in zip(names, positions, strict=True):
             if name in JOINT_NAMES:
                 q[JOINT_NAMES.index(name)] = float(value)
         self._joints = _Input(q, now, steady, stamp)
-        self._fault = "" if self._fault.startswith("joint_states") else self._fault
+        self._clear_fault("joint_states")
         return ""
 
-    def shovel_point(self, xz, *, now, steady, stamp=math.nan) -> str:
+    def shovel_point(self, xz, *, now, steady, stamp=math.nan,
+                     topic: str = "shovel_position") -> str:  # fmt: skip
         """Take a shovel_position (x, z); returns '' or the problem (non-finite)."""
         xz = np.asarray(xz, dtype=float).reshape(-1)
         if xz.shape != (2,) or not np.all(np.isfinite(xz)):
-            self._fault = "shovel_position: non-finite point"
+            self._fault = f"{topic}: point is not finite ({', '.join(map(str, xz))})"
+            self._fault_topic = "shovel_position"
             return self._fault
         self._point = _Input(xz, now, steady, stamp)
-        self._fault = "" if self._fault.startswith("shovel_position") else self._fault
+        self._clear_fault("shovel_position")
         return ""
+
+    def _clear_fault(self, kind: str) -> None:
+        if self._fault_topic == kind:
+            self._fault, self._fault_topic = "", ""
 
     def reference_path(self, times, points) -> str:
         """Take a timed reference path; returns '' or why it is ignored."""
@@ -241,9 +415,16 @@ class Controller:
             )
         return self._reference
 
-    def tick(self, now: float, steady: float) -> Tick:
-        """One control period at ROS time `now` (steady: wall clock): always a command."""
+    def tick(self, now: float, steady: float, *, budget: float | None = None,
+             fault: str = "") -> Tick:  # fmt: skip
+        """One control period at ROS time `now` (steady: wall clock): always a command.
+
+        budget: the solver's seconds for this tick (TickBudget; None: the settings'
+        time_limit). fault: a reason to command zero now (e.g. ROS time stopped) -> ERROR,
+        the history restarts."""
         cfg = self.loop_config
+        limit = float(self.resolved.settings["time_limit"]) or None
+        self._budgeted.time_limit = limit if budget is None else budget
         y, age = self._measurement(now, steady)
         ref = self._current_reference(now)
         r = r_now = None
@@ -254,7 +435,7 @@ class Controller:
         q = self._joints.value[self._joint_index]
         res = self.loop.tick(
             now, y, age, r, point=self._point.value, point_ref=r_now, joints=q,
-            fault=self._fault or None,
+            fault=fault or self._fault or None,
         )  # fmt: skip
         level, message = res.level, res.message
         waited = steady - self._started[1]
@@ -266,6 +447,8 @@ class Controller:
             r0 = np.array([r[0, outs.index("x")], r[0, outs.index("z")]])
         tick = Tick(res.u, level, message, res.mode, r0, r_now, solution=res.solution)
         tick.values = self._values(res, age, now, r_now)
+        limit = self._budgeted.time_limit
+        tick.values["budget_ms"] = "none" if limit is None else f"{limit * 1e3:.1f}"
         return tick
 
     def _values(self, res, age, now, r_now) -> dict:

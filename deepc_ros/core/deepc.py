@@ -345,18 +345,24 @@ class DeePC:
         return cost
 
     # --- solve ---------------------------------------------------------------------------
-    def solve(self, u_ini, y_ini, r, u_ref=None) -> DeePCSolution:
+    def solve(self, u_ini, y_ini, r, u_ref=None, *, time_limit=None) -> DeePCSolution:
         """Solve the problem for the past u_ini (t_ini, m), y_ini (t_ini, p) and reference
         r (n, p).
 
         u_ref: optional input reference, (n, m) or (m,) for every step; the input cost is then
         ||u_k - u_ref,k||_R^2 (None: ||u_k||_R^2, the thesis's problem).
+        time_limit: seconds for this call instead of ``config.time_limit`` (None: the
+        config's), for a caller whose budget changes from tick to tick (the node's period
+        minus its measured overhead).
         """
         u_ini, y_ini, r, u_ref = self._check_inputs(u_ini, y_ini, r, u_ref)
         cfg, d = self.config, self.data
         n, m, p, t = cfg.n, self.m, self.p, cfg.t_ini
+        limit = cfg.time_limit if time_limit is None else float(time_limit)
+        if limit is not None and not limit > 0:
+            raise ValueError(f"time_limit must be > 0 seconds or None, got {time_limit}")
         t0 = time.perf_counter()
-        deadline = None if cfg.time_limit is None else t0 + cfg.time_limit
+        deadline = None if limit is None else t0 + limit
         budget = Budget(deadline, cfg.max_iter or self.backend.default_max_iter)
         with blas_limit(cfg.blas_threads):
             out = self.backend.solve(u_ini, y_ini, r, u_ref, budget)

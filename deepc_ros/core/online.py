@@ -28,6 +28,8 @@ from deepc_ros.core.hankel import HankelData
 
 #: Default of the controller parameter online.every (the pipeline's ONLINE_EVERY).
 DEFAULT_EVERY = 5
+#: The least time a solve is given when a rebuild used up a call's time limit [s].
+MIN_TIME_LIMIT = 1e-4
 
 
 def window_problem(window: int, t_ini: int, n: int) -> str | None:
@@ -95,8 +97,11 @@ class OnlineDeePC:
         self._u.extend(np.array(u_ini, dtype=float))
         self._y.extend(np.array(y_ini, dtype=float))
 
-    def solve(self, u_ini, y_ini, r, u_ref=None) -> DeePCSolution:
-        """Record this call's rows, rebuild when due, then solve (DeePC.solve)."""
+    def solve(self, u_ini, y_ini, r, u_ref=None, *, time_limit=None) -> DeePCSolution:
+        """Record this call's rows, rebuild when due, then solve (DeePC.solve).
+
+        time_limit: seconds for the whole call (None: the config's per solve); a rebuild's
+        time is taken from it, so the call stays within it."""
         u_ini = np.asarray(u_ini, dtype=float)
         y_ini = np.asarray(y_ini, dtype=float)
         rebuild, error = 0.0, ""
@@ -116,7 +121,9 @@ class OnlineDeePC:
                 rebuild = time.perf_counter() - t0
             if self._since is not None:
                 self._since += 1
-        sol = self._ctrl.solve(u_ini, y_ini, r, u_ref=u_ref)
+        if time_limit is not None:
+            time_limit = max(float(time_limit) - rebuild, MIN_TIME_LIMIT)
+        sol = self._ctrl.solve(u_ini, y_ini, r, u_ref=u_ref, time_limit=time_limit)
         sol.solve_time += rebuild
         sol.info["rebuild_time"] = rebuild
         sol.info["online_columns"] = self._ctrl.data.columns - self.data.columns

@@ -143,3 +143,128 @@ def destroy_all(nodes, context) -> None:
         except Exception:
             pass
     rclpy.try_shutdown(context=context)
+
+
+# ----------------------------------------------------------------------------- QoS
+def sensor_qos():
+    """QoS of the measurement subscriptions: best effort, so they match both reliable
+    publishers and sensor drivers that publish with SensorDataQoS (best effort)."""
+    from rclpy.qos import qos_profile_sensor_data
+
+    return qos_profile_sensor_data
+
+
+def command_qos():
+    """QoS of the command publishers: reliable, volatile, keep last 10 -- the ROS default,
+    which a valve node with default QoS and ros2_control's forward_command_controller
+    (SystemDefaultsQoS) both match; best-effort subscribers match it too."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=10,
+        reliability=ReliabilityPolicy.RELIABLE,
+        durability=DurabilityPolicy.VOLATILE,
+    )
+
+
+# ------------------------------------------------------------------------- signals
+class StopSignals:
+    """SIGINT and SIGTERM -> a flag the spin loop checks, so the node sends its final zero
+    command with the context still up; a second signal raises KeyboardInterrupt.
+
+    The handlers are installed explicitly, so a SIGINT that the process inherited as ignored
+    (a shell's ``&``) stops the node too. Pass ``SignalHandlerOptions.NO`` to rclpy.init.
+    """
+
+    def __init__(self):
+        import signal
+
+        self.received: int | None = None
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(sig, self._handle)
+
+    def _handle(self, signum, frame):
+        if self.received is not None:
+            raise KeyboardInterrupt
+        self.received = signum
+
+    def __bool__(self) -> bool:
+        return self.received is not None
+
+
+def spin_until_stopped(node, stop: StopSignals, done=None, period: float = 0.1) -> None:
+    """Spin `node` until a stop signal, the context's shutdown or ``done()``."""
+    import rclpy
+
+    while rclpy.ok(context=node.context) and not stop and not (done is not None and done()):
+        rclpy.spin_once(node, timeout_sec=period)
+
+
+# ---------------------------------------------------------------------------- --help
+def wants_help(argv) -> bool:
+    """True when the command line asks for --help / -h (before any --ros-args)."""
+    args = list(argv[1:] if argv else [])
+    if "--ros-args" in args:
+        args = args[: args.index("--ros-args")]
+    return any(a in ("-h", "--help") for a in args)
+
+
+def format_value(value) -> str:
+    """A parameter value as it would be written on the command line / in YAML."""
+    if isinstance(value, str):
+        return f'"{value}"'
+    if isinstance(value, bool):
+        return str(value).lower()
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(format_value(v) for v in value) + "]"
+    if value is None:
+        return "(unset)"
+    return str(value)
+
+
+def help_text(name: str, summary: str, rows, notes: str = "") -> str:
+    """Usage and a parameter table: rows of (name, type, default, description)."""
+    lines = [
+        f"usage: {name} [-h] [--ros-args [--params-file FILE] [-p NAME:=VALUE ...] "
+        "[-r __ns:=/NAMESPACE] [-r FROM:=TO ...]]",
+        "",
+        summary.strip(),
+        "",
+        "parameters (name, type, default: description):",
+    ]
+    for pname, kind, default, description in rows:
+        lines.append(f"  {pname} ({kind}, {format_value(default)}): {description}")
+    if notes:
+        lines += ["", notes.strip()]
+    return "\n".join(lines) + "\n"
+
+
+# ------------------------------------------------------------------------- parameters
+def declare_all(node, rows) -> None:
+    """Declare (name, default, description) rows; a `Parameter.Type` default declares a typed
+    array set to [] (so every parameter has a readable value: ``ros2 param dump`` and
+    GetParameters work; [] means unset)."""
+    from rcl_interfaces.msg import ParameterDescriptor
+    from rclpy.parameter import Parameter
+
+    for name, default, description in rows:
+        descriptor = ParameterDescriptor(description=description)
+        param = node.declare_parameter(name, default, descriptor)
+        if isinstance(default, Parameter.Type) and param.type_ == Parameter.Type.NOT_SET:
+            node.set_parameters([Parameter(name, default, [])])
+
+
+def help_rows(rows):
+    """(name, type, default, description) for help_text from (name, default, description)."""
+    from rclpy.parameter import Parameter
+
+    out = []
+    for name, default, description in rows:
+        if isinstance(default, Parameter.Type):
+            kind, value = default.name.lower(), []
+        else:
+            kind = Parameter.Type.from_parameter_value(default).name.lower()
+            value = default
+        out.append((name, kind, value, description))
+    return out

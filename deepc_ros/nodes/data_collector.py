@@ -18,15 +18,23 @@ import time
 from pathlib import Path
 
 import rclpy
-from rcl_interfaces.msg import ParameterDescriptor
 from rclpy.clock import Clock, ClockType
 from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import SetBool
 
 from deepc_ros.bagio import RECORD_TOPICS, STORAGES, BagError, BagRecorder
+from deepc_ros.nodes.common import (
+    StopSignals,
+    declare_all,
+    help_rows,
+    help_text,
+    spin_until_stopped,
+    wants_help,
+)
 
 NODE_NAME = "data_collector"
 #: (name, default, description)
@@ -58,8 +66,7 @@ class DataCollector(Node):
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs):
         super().__init__(node_name, **kwargs)
-        for name, default, description in PARAMETERS:
-            self.declare_parameter(name, default, ParameterDescriptor(description=description))
+        declare_all(self, PARAMETERS)
         p = {name: self.get_parameter(name).value for name, _, _ in PARAMETERS}
         if p["storage"] not in STORAGES:
             raise BagError(
@@ -206,18 +213,36 @@ class DataCollector(Node):
             super().destroy_node()
 
 
+def usage() -> str:
+    """--help: the parameters with their descriptions and defaults."""
+    return help_text(
+        NODE_NAME,
+        "Records the DeePC topics to a crash-safe rosbag2 bag (MCAP default) until "
+        "SIGINT/SIGTERM; ~/record (std_srvs/SetBool) pauses and resumes.",
+        help_rows(PARAMETERS),
+        "example: data_collector --ros-args --params-file config/data_collector.yaml "
+        "-p output:=my_bag -p use_sim_time:=true",
+    )
+
+
 def main(argv=None) -> int:
-    """Record until SIGINT/SIGTERM; exit 1 with one line on a bag or parameter error."""
-    rclpy.init(args=argv)
+    """Record until SIGINT/SIGTERM (also when SIGINT was inherited ignored); exit 1 with one
+    line on a bag or parameter error."""
+    args = sys.argv if argv is None else argv
+    if wants_help(args):
+        print(usage(), end="")
+        return 0
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = StopSignals()
     node = None
     rc = 0
     try:
         node = DataCollector()
-        rclpy.spin(node)
+        spin_until_stopped(node, stop)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, ParameterException) as err:  # BagError is a ValueError
-        print(f"{NODE_NAME}: {err}", file=sys.stderr)
+        print(f"{NODE_NAME}: {' '.join(str(err).split())}", file=sys.stderr)
         rc = 1
     finally:
         if node is not None:

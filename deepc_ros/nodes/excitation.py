@@ -11,14 +11,12 @@ timer (for a simulator in lockstep, which only advances when it receives a comma
 from __future__ import annotations
 
 import math
-import signal
 import sys
 
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PointStamped
-from rcl_interfaces.msg import ParameterDescriptor
-from rclpy.exceptions import ParameterException, ParameterUninitializedException
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -29,17 +27,25 @@ from deepc_ros.core.channels import JOINT_NAMES, joint_indices
 from deepc_ros.core.excitation import Excitation, ExcitationConfig
 from deepc_ros.nodes.common import (
     COMMAND_FORMATS,
+    StopSignals,
+    command_qos,
     command_type,
+    declare_all,
     flush,
+    help_rows,
+    help_text,
     joint_state_positions,
     make_command,
     point_xz,
+    sensor_qos,
+    spin_until_stopped,
+    wants_help,
 )
 
 NODE_NAME = "excitation"
 PUBLISH_ON = ("timer", "joint_states")
 _DOUBLE_ARRAY = Parameter.Type.DOUBLE_ARRAY
-#: (name, default, description); a Parameter.Type default may stay unset (read as None).
+#: (name, default, description); a Parameter.Type default is a typed array, [] = unset.
 PARAMETERS = (
     ("joints", ["boom", "dipper"], "joints to excite, in command order (others are not sent)"),
     ("command_format", "joint_state", "joint_state (names + velocities) or float64_multi_array"),
@@ -83,9 +89,8 @@ class ExcitationNode(Node):
 
     def __init__(self, node_name: str = NODE_NAME, **kwargs):
         super().__init__(node_name, **kwargs)
-        for name, default, description in PARAMETERS:
-            self.declare_parameter(name, default, ParameterDescriptor(description=description))
-        p = {name: self._value(name) for name, _, _ in PARAMETERS}
+        declare_all(self, PARAMETERS)
+        p = {name: self.get_parameter(name).value for name, _, _ in PARAMETERS}
         self.joints = tuple(p["joints"] or ())
         joint_indices(self.joints)  # ValueError naming an unknown joint
         if p["command_format"] not in COMMAND_FORMATS:
@@ -157,10 +162,13 @@ class ExcitationNode(Node):
         except ValueError as err:
             raise ValueError(f"excitation parameters: {err}") from None
 
-        self._cmd_pub = self.create_publisher(command_type(self.format), p["topics.commands"], 10)
-        self.create_subscription(JointState, p["topics.joint_states"], self._on_joints, 10)
+        self._cmd_pub = self.create_publisher(
+            command_type(self.format), p["topics.commands"], command_qos()
+        )
+        sub = self.create_subscription
+        sub(JointState, p["topics.joint_states"], self._on_joints, sensor_qos())
         if region is not None:
-            self.create_subscription(PointStamped, p["topics.shovel_position"], self._on_point, 10)
+            sub(PointStamped, p["topics.shovel_position"], self._on_point, sensor_qos())
         self._index = [JOINT_NAMES.index(n) for n in self.joints]
         self._q = None
         self._q_time = None
@@ -177,13 +185,6 @@ class ExcitationNode(Node):
             f"excitation of {', '.join(self.joints)} for {self.config.duration:.1f} s "
             f"(seed {self.config.seed}), waiting for joint states"
         )
-
-    def _value(self, name: str):
-        """Parameter value; None for a typed parameter left unset."""
-        try:
-            return self.get_parameter(name).value
-        except ParameterUninitializedException:
-            return None
 
     def _now(self) -> float:
         return self.get_clock().now().nanoseconds * 1e-9
@@ -249,8 +250,15 @@ class ExcitationNode(Node):
             flush(self._cmd_pub)
 
 
-def _raise_interrupt(signum, frame):
-    raise KeyboardInterrupt
+def usage() -> str:
+    """--help: the parameters with their descriptions and defaults."""
+    return help_text(
+        NODE_NAME,
+        "Smooth persistently exciting joint velocity commands for data collection (thesis "
+        "5.2.1): starts on the first joint_states, zero when over, stale or stopped.",
+        help_rows(PARAMETERS),
+        "example: excitation --ros-args --params-file config/excitation.yaml -p duration:=120.0",
+    )
 
 
 def main(argv=None) -> int:
@@ -258,20 +266,24 @@ def main(argv=None) -> int:
     error line on bad parameters.
 
     rclpy's own signal handlers would shut the context down before the final zero command could
-    go out, so SIGINT/SIGTERM become KeyboardInterrupt here instead.
+    go out, so SIGINT/SIGTERM only raise a flag here (common.StopSignals; also when SIGINT was
+    inherited ignored) and the zero command goes out with the context still up.
     """
-    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
-    signal.signal(signal.SIGTERM, _raise_interrupt)
+    args = sys.argv if argv is None else argv
+    if wants_help(args):
+        print(usage(), end="")
+        return 0
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = StopSignals()
     node = None
     rc = 0
     try:
         node = ExcitationNode()
-        while rclpy.ok() and not (node.done and node.exit_when_done):
-            rclpy.spin_once(node, timeout_sec=0.1)
+        spin_until_stopped(node, stop, done=lambda: node.done and node.exit_when_done)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     except (ValueError, ParameterException) as err:
-        print(f"{NODE_NAME}: {err}", file=sys.stderr)
+        print(f"{NODE_NAME}: {' '.join(str(err).split())}", file=sys.stderr)
         rc = 1
     finally:
         if node is not None:

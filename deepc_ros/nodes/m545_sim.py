@@ -20,27 +20,53 @@ import sys
 import numpy as np
 import rclpy
 from geometry_msgs.msg import PointStamped
-from rcl_interfaces.msg import ParameterDescriptor, SetParametersResult
+from rcl_interfaces.msg import SetParametersResult
 from rclpy.clock import Clock, ClockType
 from rclpy.event_handler import PublisherEventCallbacks
-from rclpy.exceptions import ParameterException, ParameterUninitializedException
+from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 from std_srvs.srv import Trigger
 
 from deepc_ros.core.channels import ACTIVE_JOINTS, JOINT_NAMES
 from deepc_ros.nodes.common import (
+    StopSignals,
     command_type,
     command_velocities,
+    declare_all,
+    help_rows,
+    help_text,
     make_point,
+    spin_until_stopped,
     stamp_from_seconds,
+    wants_help,
 )
 from deepc_ros.sim.m545 import M545Measurement, M545Params, M545Sim
 
 NODE_NAME = "m545_sim"
+_D = M545Params()
+#: (name, default, description); a Parameter.Type default is a typed array, [] = unset.
+PARAMETERS = (
+    ("dof", _D.dof, "2 (boom, dipper; telescope and shovel frozen) or 4"),
+    ("lockstep", False, "advance one period per received command"),
+    ("lockstep_timeout", 1.0, "wall s without a command before a zero-command period"),
+    ("real_time_factor", 1.0, "free-running speed: 1.0 wall clock, 0.0 max speed"),
+    ("noise_eta", _D.noise_eta, "measurement noise eta of thesis eq. (5.9)"),
+    ("seed", 0, "noise generator seed (same seed: same trajectory)"),
+    ("telescope_stroke", _D.telescope_stroke, "frozen telescope stroke in 2-DOF [m]"),
+    ("shovel_angle", _D.shovel_angle, "frozen shovel angle in 2-DOF [rad]"),
+    ("initial_pose", Parameter.Type.DOUBLE_ARRAY,
+     "joint positions at start/reset [rad, rad, m, rad]; [] = the nominal pose"),
+    ("load_mass", _D.load_mass, "payload in the shovel [kg]"),
+    ("dead_time_scale", 1.0, "factor on the default valve dead times (0: none)"),
+    ("watchdog_timeout", _D.watchdog_timeout, "valves close after this [sim s]"),
+    ("command_format", "joint_state", "joint_state or float64_multi_array"),
+    ("frame_id", "cabin", "frame of shovel_position and imu"),
+)  # fmt: skip
 
 
 class M545SimNode(Node):
@@ -48,7 +74,7 @@ class M545SimNode(Node):
 
     def __init__(self, **kwargs):
         super().__init__(NODE_NAME, **kwargs)
-        self._declare_parameters()
+        declare_all(self, PARAMETERS)
         if self.get_parameter("use_sim_time").value:
             self.get_logger().warning("m545_sim is the clock source: ignoring use_sim_time:=true")
             self.set_parameters([Parameter("use_sim_time", value=False)])
@@ -95,40 +121,10 @@ class M545SimNode(Node):
 
     # -- parameters ----------------------------------------------------------------------------
 
-    def _declare_parameters(self) -> None:
-        d = M545Params()
-
-        def declare(name, default, description):
-            self.declare_parameter(name, default, ParameterDescriptor(description=description))
-
-        declare("dof", d.dof, "2 (boom, dipper; telescope and shovel frozen) or 4")
-        declare("lockstep", False, "advance one period per received command")
-        declare("lockstep_timeout", 1.0, "wall s without a command before a zero-command period")
-        declare("real_time_factor", 1.0, "free-running speed: 1.0 wall clock, 0.0 max speed")
-        declare("noise_eta", d.noise_eta, "measurement noise eta of thesis eq. (5.9)")
-        declare("seed", 0, "noise generator seed (same seed: same trajectory)")
-        declare("telescope_stroke", d.telescope_stroke, "frozen telescope stroke in 2-DOF [m]")
-        declare("shovel_angle", d.shovel_angle, "frozen shovel angle in 2-DOF [rad]")
-        self.declare_parameter(
-            "initial_pose",
-            Parameter.Type.DOUBLE_ARRAY,
-            ParameterDescriptor(
-                description="joint positions at start/reset [rad, rad, m, rad]; unset: nominal"
-            ),
-        )
-        declare("load_mass", d.load_mass, "payload in the shovel [kg]")
-        declare("dead_time_scale", 1.0, "factor on the default valve dead times (0: none)")
-        declare("watchdog_timeout", d.watchdog_timeout, "valves close after this [sim s]")
-        declare("command_format", "joint_state", "joint_state or float64_multi_array")
-        declare("frame_id", "cabin", "frame of shovel_position and imu")
-
     def _sim_params(self) -> M545Params:
         """M545Params from the node parameters (ValueError naming a bad one)."""
         get = self.get_parameter
-        try:
-            pose = list(get("initial_pose").value)
-        except ParameterUninitializedException:
-            pose = None
+        pose = list(get("initial_pose").value or []) or None
         scale = get("dead_time_scale").value
         if not (math.isfinite(scale) and scale >= 0):
             raise ValueError(f"parameter 'dead_time_scale' must be >= 0, got {scale}")
@@ -251,17 +247,34 @@ class M545SimNode(Node):
         return response
 
 
+def usage() -> str:
+    """--help: the parameters with their descriptions and defaults."""
+    return help_text(
+        NODE_NAME,
+        "The pymunk M545 as a ROS node and the clock source: joint_velocity_commands in; "
+        "joint_states, shovel_position, imu and /clock out every simulated period.",
+        help_rows(PARAMETERS),
+        "example: m545_sim --ros-args --params-file config/sim.yaml -p lockstep:=true",
+    )
+
+
 def main(argv=None) -> int:
-    """Entry point: spin the simulator node until shutdown."""
-    rclpy.init(args=argv)
+    """Entry point: spin the simulator node until SIGINT/SIGTERM (also when SIGINT was
+    inherited ignored) or shutdown; exit 1 with one line on a bad parameter."""
+    args = sys.argv if argv is None else argv
+    if wants_help(args):
+        print(usage(), end="")
+        return 0
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    stop = StopSignals()
     try:
         node = M545SimNode()
     except (ValueError, ParameterException) as err:
-        print(f"{NODE_NAME}: {err}", file=sys.stderr)
+        print(f"{NODE_NAME}: {' '.join(str(err).split())}", file=sys.stderr)
         rclpy.try_shutdown()
         return 1
     try:
-        rclpy.spin(node)
+        spin_until_stopped(node, stop)
     except (KeyboardInterrupt, ExternalShutdownException):
         pass
     finally:
