@@ -28,18 +28,18 @@ from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import PointStamped, PoseStamped
 from nav_msgs.msg import Path
 from rclpy.context import Context
+from rclpy.exceptions import InvalidParameterValueException
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.lifecycle import TransitionCallbackReturn
-from rclpy.exceptions import InvalidParameterValueException
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, qos_profile_sensor_data
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 from std_msgs.msg import Float64MultiArray
 
+from deepc_ros.core.channels import JOINT_NAMES
 from deepc_ros.core.control_loop import ERROR, OK, WARN
 from deepc_ros.core.hankel import HankelData
-from deepc_ros.core.channels import JOINT_NAMES
 from deepc_ros.nodes.common import make_point, stamp_from_seconds
 from deepc_ros.nodes.deepc_controller import DeePCController
 from deepc_ros.nodes.m545_sim import M545SimNode
@@ -197,8 +197,13 @@ class Rig:
             c0, d0 = len(self.commands), len(self.ticks)
             if what != "stale":
                 stamp = stamp_from_seconds(meas.t + stamp_offset)
-                js = what if isinstance(what, JointState) else JointState(
-                    name=list(JOINT_NAMES), position=[float(v) for v in meas.joint_positions])
+                js = (
+                    what
+                    if isinstance(what, JointState)
+                    else JointState(
+                        name=list(JOINT_NAMES), position=[float(v) for v in meas.joint_positions]
+                    )
+                )
                 js.header.stamp = stamp
                 self.joints_pub.publish(js)
                 self.point_pub.publish(make_point(meas.shovel_xz, stamp))
@@ -480,8 +485,9 @@ def test_float64_multi_array_commands_in_joint_order(rig_factory, artifact):
 def test_reference_topic_path_sampled_by_time_and_last_pose_held(rig_factory, artifact):
     rig = rig_factory(
         # the test's clock stands still while the path is discovered: no watchdog trip
-        controller_params(artifact, autostart=True, stale_timeout=1.0,
-                          **{"reference.type": "topic"}),
+        controller_params(
+            artifact, autostart=True, stale_timeout=1.0, **{"reference.type": "topic"}
+        ),
         lockstep=False,
     )
     rig.drive(T_INI + 3)  # no path yet: history fills, then it waits commanding zero
@@ -547,7 +553,8 @@ def test_every_parameter_has_a_value_a_range_and_the_profiles_default(ctx, artif
         assert len(got) == len(names)
         unset = [n for n, v in zip(names, got, strict=True) if v.type == 0]
         assert not unset, unset
-        descs = {d.name: d for d in spin_future(R(), client.describe_parameters(names)).descriptors}
+        described = spin_future(R(), client.describe_parameters(names)).descriptors
+        descs = {d.name: d for d in described}
         for spec in PARAMETERS:
             d = descs[spec.name]
             assert d.read_only == (spec.when == "fixed"), spec.name
@@ -568,9 +575,7 @@ def test_every_parameter_has_a_value_a_range_and_the_profiles_default(ctx, artif
 
 
 @pytest.mark.ros
-def test_runtime_changes_applied_at_the_next_tick_or_refused_with_a_reason(
-    rig_factory, artifact
-):
+def test_runtime_changes_applied_at_the_next_tick_or_refused_with_a_reason(rig_factory, artifact):
     rig = rig_factory(controller_params(artifact, autostart=True), lockstep=False)
     rig.drive(T_INI + 5)
     ctrl = rig.ctrl
@@ -636,9 +641,7 @@ def test_bad_joint_states_give_error_naming_topic_and_field_and_zero(
 def test_measurement_lag_is_reported_only_when_the_clocks_agree(rig_factory, artifact):
     rig = rig_factory(controller_params(artifact, autostart=True), lockstep=False)
     rig.drive(5, stamp_offset=1.8e9)  # a driver stamping wall time, the controller on sim time
-    assert {values_of(s)["measurement_lag_s"] for s in rig.ticks} == {
-        "n/a (sensor clock differs)"
-    }
+    assert {values_of(s)["measurement_lag_s"] for s in rig.ticks} == {"n/a (sensor clock differs)"}
     rig.drive(3)
     assert float(values_of(rig.ticks[-1])["measurement_lag_s"]) == pytest.approx(0.0, abs=1e-6)
 
@@ -751,8 +754,9 @@ def test_controller_prepare_refuses_and_apply_keeps_the_history(artifact):
                                   if k != "use_sim_time"})  # fmt: skip
 
     def resolved(**changes):
-        return ControllerSettings.from_values({**values, **{k.replace("__", "."): v for k, v in
-                                               changes.items()}}).resolve(artifact_facts(data))
+        return ControllerSettings.from_values(
+            {**values, **{k.replace("__", "."): v for k, v in changes.items()}}
+        ).resolve(artifact_facts(data))
 
     ctrl = Controller(resolved(), data)
     u, y = collect(60, seed=3)
