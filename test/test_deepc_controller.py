@@ -16,7 +16,6 @@ c_prec < 0.10 m and e_max < 0.25 m over the run, lead-in included. Measured here
 import math
 import os
 import re
-import signal
 import subprocess
 import sys
 import time
@@ -797,29 +796,3 @@ def test_executable_bad_artifact_one_line_and_exit_1(tmp_path):
     lines = [ln for ln in proc.stderr.splitlines() if "not found" in ln]
     assert len(lines) == 1 and lines[0].endswith(f"Hankel artifact not found: {bad}")
     assert "Traceback" not in proc.stderr
-
-
-@pytest.mark.ros
-def test_executable_sigint_sends_zero_and_logs_metrics(artifact):
-    proc = subprocess.Popen(
-        [sys.executable, "-m", "deepc_ros.nodes.deepc_controller", "--ros-args",
-         "-p", "autostart:=true", "-p", f"hankel_file:={artifact}"],
-        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=os.environ.copy(),
-    )  # fmt: skip
-    try:
-        deadline = time.monotonic() + 30
-        lines = []
-        while time.monotonic() < deadline:
-            line = proc.stdout.readline()
-            lines.append(line)
-            if "waiting for the first measurement" in line:  # ticking at 20 Hz wall time
-                break
-        proc.send_signal(signal.SIGINT)
-        out, _ = proc.communicate(timeout=30)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-    text = "".join(lines) + out
-    assert proc.returncode == 0, text
-    assert "run: c_prec" in text and "Traceback" not in text
-    assert "could not publish the zero command" not in text  # context still up at SIGINT

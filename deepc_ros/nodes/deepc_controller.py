@@ -376,7 +376,7 @@ class DeePCController(Node):
         self._apply_pending()
         budget = self._budget.budget(float(self.settings["time_limit"]) or None,
                                      self._available())  # fmt: skip
-        tick = self._run_tick(stamp, budget=budget)
+        tick = self._run_tick(stamp, start=start, budget=budget)
         self._last_tick = time.monotonic()
         sol = None if tick is None else tick.solution
         solve = float(getattr(sol, "solve_time", 0.0)) if sol is not None else 0.0
@@ -401,8 +401,9 @@ class DeePCController(Node):
             f"(use_sim_time: is /clock published?)",
         )
 
-    def _run_tick(self, stamp, **kwargs):
+    def _run_tick(self, stamp, start=None, **kwargs):
         """Tick the controller at ROS time `stamp` and publish; a bug commands zero."""
+        start = time.perf_counter() if start is None else start
         try:
             tick = self.controller.tick(stamp.nanoseconds * 1e-9, time.monotonic(), **kwargs)
         except Exception as exc:  # a bug must not leave the last command standing
@@ -415,6 +416,9 @@ class DeePCController(Node):
             ahead = stamp + Duration(nanoseconds=int(round(offset * 1e9)))
             self._ref_pub.publish(make_point(tick.r0, ahead.to_msg(), self.settings["frame_id"]))
         values = dict(tick.values)
+        values["tick_ms"] = f"{(time.perf_counter() - start) * 1e3:.3f}"  # up to here
+        if self._budget is not None:
+            values["overhead_ms"] = f"{self._budget.overhead * 1e3:.3f}"
         values["warnings"] = tick.message if tick.level > 0 else ""
         if values.get("online_error"):
             self.get_logger().warning(values["online_error"])
