@@ -417,6 +417,7 @@ class DeePCController(Node):
             self._ref_pub.publish(make_point(tick.r0, ahead.to_msg(), self.settings["frame_id"]))
         values = dict(tick.values)
         values["tick_ms"] = f"{(time.perf_counter() - start) * 1e3:.3f}"  # up to here
+        values["steady_s"] = f"{time.monotonic():.6f}"  # when the command went out (wall)
         if self._budget is not None:
             values["overhead_ms"] = f"{self._budget.overhead * 1e3:.3f}"
         values["warnings"] = tick.message if tick.level > 0 else ""
