@@ -39,10 +39,11 @@ from std_msgs.msg import Float64MultiArray
 from deepc_ros.core.channels import JOINT_NAMES
 from deepc_ros.core.control_loop import ERROR, OK, WARN
 from deepc_ros.core.hankel import HankelData
+from deepc_ros.core.kinematics import inverse_kinematics_2dof
 from deepc_ros.nodes.common import make_point, stamp_from_seconds
 from deepc_ros.nodes.deepc_controller import DeePCController
 from deepc_ros.nodes.m545_sim import M545SimNode
-from deepc_ros.sim.m545 import M545Sim, inverse_kinematics_2dof
+from deepc_ros.sim.m545 import M545Sim
 
 DT, T_INI, N, T_DATA = 0.05, 20, 20, 250
 JOINTS, OUTPUTS = ["boom", "dipper"], ["x", "z"]

@@ -15,8 +15,9 @@ from pathlib import Path
 
 import numpy as np
 
-from deepc_ros.bagio import BagRecorder, Series, typestore
+from deepc_ros.bagio import BagRecorder, typestore
 from deepc_ros.core.channels import JOINT_NAMES, POINT_NAMES
+from deepc_ros.core.resample import Series
 
 #: Topic, ROS type and role of what a simulated run records (the nodes' default names).
 TOPICS = (
