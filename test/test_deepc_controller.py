@@ -108,6 +108,8 @@ def controller_params(path, **overrides) -> dict:
         "u_min": [-U_MAX],
         "u_max": [U_MAX],
         "lambda_g": 30.0,  # TODO(robustness): the profile's 3.0 diverges on these data
+        # the test is the clock: a pause of the test process must not look like a dead /clock
+        "stale_timeout": 1.0,
         "use_sim_time": True,
     }
     params.update(overrides)
@@ -132,19 +134,22 @@ def values_of(status) -> dict:
 
 
 class Rig:
-    """Controller + m545_sim + probe in one executor on the simulator's clock.
+    """Controller + m545_sim + probe in one executor on the simulator's clock; the controller
+    without a wall-clock budget (realtime=False) unless a test asks for it.
 
     lockstep=True: the sim node spins and advances one period per command (the real
     closed loop). lockstep=False: the test drives the sim node's simulator itself, so it
     can corrupt or withhold measurements (`drive`).
     """
 
-    def __init__(self, ctx, params, lockstep=True, command_format="joint_state"):
+    def __init__(self, ctx, params, lockstep=True, command_format="joint_state", realtime=False):
         self.ex = SingleThreadedExecutor(context=ctx)
         sim_params = {"dof": 2, "lockstep": True, "command_format": command_format}
         self.sim = M545SimNode(context=ctx, parameter_overrides=_params(sim_params))
         params = {**params, "command_format": command_format}
-        self.ctrl = DeePCController(context=ctx, parameter_overrides=_params(params))
+        self.ctrl = DeePCController(
+            context=ctx, parameter_overrides=_params(params), realtime=realtime
+        )
         self.probe = rclpy.create_node("probe", context=ctx)
         self.cmd_type = JointState if command_format == "joint_state" else Float64MultiArray
         self.commands, self.diags, self.refs = [], [], []
@@ -375,9 +380,7 @@ def test_closed_loop_circle_tracking_in_lockstep(rig_factory, artifact):
     )
     assert m["tracked_ticks"] >= (duration / DT) - T_INI - 5
     assert m["c_prec"] < 0.10 and m["e_max"] < 0.25
-    # the solver's budget is wall time (the period minus the overhead) even in lockstep: on
-    # a loaded machine an odd solve may fall back on its plan, never more than a few
-    assert m["fallbacks"] <= 0.02 * m["ticks"] and m["zero_after_fallback"] == 0
+    assert m["fallbacks"] == 0 and m["zero_after_fallback"] == 0  # no wall-clock budget
     np.testing.assert_array_equal(rig.velocities(rig.commands[-1]), [0.0, 0.0])  # deactivate
     assert_safe(rig, m["ticks"])
     lags = [float(values_of(s)["measurement_lag_s"]) for s in rig.ticks[5:]]
@@ -391,7 +394,8 @@ def test_closed_loop_circle_tracking_in_lockstep(rig_factory, artifact):
 
 @pytest.mark.ros
 def test_nan_and_stale_inputs_command_zero_then_recover(rig_factory, artifact):
-    rig = rig_factory(controller_params(artifact, autostart=True), lockstep=False)
+    rig = rig_factory(controller_params(artifact, autostart=True, stale_timeout=0.1),
+                      lockstep=False)  # fmt: skip
     rig.drive(T_INI + 8)
     assert values_of(rig.ticks[-1])["mode"] == "deepc"
 
@@ -677,7 +681,8 @@ def test_status_at_one_hertz_while_unconfigured_inactive_and_waiting_for_ros_tim
 def test_stopped_clock_gives_zero_and_error_on_the_steady_clock_then_recovers(
     rig_factory, artifact
 ):
-    rig = rig_factory(controller_params(artifact, autostart=True), lockstep=False)
+    rig = rig_factory(controller_params(artifact, autostart=True, stale_timeout=0.5),
+                      lockstep=False)  # fmt: skip
     rig.drive(T_INI + 5)
     assert np.any(rig.velocities(rig.commands[-1]) != 0.0)
     frozen = rig.commands[-1].header.stamp
@@ -696,15 +701,24 @@ def test_stopped_clock_gives_zero_and_error_on_the_steady_clock_then_recovers(
 @pytest.mark.ros
 def test_budget_never_exceeds_the_period_or_time_limit(rig_factory, artifact):
     rig = rig_factory(controller_params(artifact, autostart=True, time_limit=0.03),
-                      lockstep=False)  # fmt: skip
+                      lockstep=False, realtime=True)  # fmt: skip
     rig.drive(T_INI + 10)
-    budgets = [float(values_of(s)["budget_ms"]) for s in rig.ticks]
-    assert budgets and max(budgets) <= 30.0
+    margin = rig.ctrl._budget.margin * 1e3
+
+    def solving(ticks):
+        return [values_of(s) for s in ticks if values_of(s)["budget_ms"] != "none"]
+
+    # each solve's budget: at most time_limit and at most the period less the tick's time
+    # before the solve, the reserve (after the solve) and the margin
+    def within_period(v):  # (or the least budget, when the tick was late already)
+        b = float(v["budget_ms"])
+        return b <= DT * 1e3 - float(v["reserve_ms"]) - margin + 0.05 or b == 0.5
+
+    for v in solving(rig.ticks):
+        assert float(v["budget_ms"]) <= 30.0 + 0.05 and within_period(v)
     rig.ctrl.set_parameters([Parameter("time_limit", value=0.0)])  # the period's cap only
     rig.drive(5)
-    budgets = [float(values_of(s)["budget_ms"]) for s in rig.ticks[-5:]]
-    overhead = rig.ctrl._budget.overhead
-    assert max(budgets) <= (DT - overhead) * 1e3 and min(budgets) > 30.0
+    assert all(within_period(v) for v in solving(rig.ticks[-5:]))
 
 
 @pytest.mark.ros
@@ -727,21 +741,47 @@ def test_best_effort_and_reliable_publishers_and_subscribers_all_connect(rig_fac
 
 
 # ------------------------------------------------------------- ROS-free front end
-def test_tick_budget_subtracts_the_measured_overhead_and_the_solvers_overrun():
-    from deepc_ros.core.controller import MIN_BUDGET, TickBudget
+def test_tick_budget_keeps_the_measured_post_solve_time_and_the_solvers_overrun():
+    from deepc_ros.core.controller import TickBudget
 
     b = TickBudget(0.05, margin=0.002)
-    assert b.budget() == pytest.approx(0.048) and b.budget(0.03) == 0.03
-    for _ in range(50):
-        b.record(0.012, 0.008, 0.02)  # 4 ms outside the solver
-    assert b.overhead == pytest.approx(0.004)
-    assert b.budget(0.045) == pytest.approx(0.044)
-    assert b.budget(0.045, available=0.03) == pytest.approx(0.024)  # a late tick
-    for _ in range(100):
-        b.record(0.050, 0.046, 0.040)  # the solver overran its budget by 6 ms
-    assert b.overhead == pytest.approx(0.010)
-    assert b.budget() == pytest.approx(0.038)
-    assert b.budget(available=0.0) == MIN_BUDGET and b.budget(1e-6, 0.0) == 1e-6
+    assert b.deadline(10.0) == pytest.approx(10.048)
+    for k in range(50):  # 4 ms of work after each solve, no overrun
+        b.record(solve_end=k + 0.02, tick_end=k + 0.024, deadline=k + 0.03)
+    assert b.reserve == pytest.approx(0.004)
+    assert b.deadline(10.0) == pytest.approx(10.044)
+    assert b.deadline(10.0, available=0.03) == pytest.approx(10.024)  # a late tick
+    for k in range(100):  # the solver overran its deadline by 6 ms
+        b.record(solve_end=k + 0.046, tick_end=k + 0.050, deadline=k + 0.040)
+    assert b.reserve == pytest.approx(0.010)
+    assert b.deadline(10.0) == pytest.approx(10.038)
+    for k in range(100):  # ... by 100 ms whatever its budget: at most a quarter period kept
+        b.record(solve_end=k + 0.140, tick_end=k + 0.144, deadline=k + 0.040)
+    assert b.reserve == pytest.approx(0.004 + 0.0125)
+
+
+def test_each_solve_gets_the_time_left_to_the_deadline_at_most_time_limit(artifact):
+    from deepc_ros.core.controller import MIN_BUDGET, _Budgeted
+
+    class Solver:
+        def solve(self, u_ini, y_ini, r, time_limit=None):
+            self.got = time_limit
+            return None
+
+    s = Solver()
+    b = _Budgeted(s)
+    b.time_limit, b.deadline = 0.045, time.perf_counter() + 0.030
+    b.solve(None, None, None)
+    assert 0.0 < s.got <= 0.030 and b.given == s.got and b.ended is not None
+    b.deadline = time.perf_counter() + 1.0
+    b.solve(None, None, None)
+    assert s.got == 0.045
+    b.deadline = time.perf_counter() - 1.0  # already late: the least budget, never negative
+    b.solve(None, None, None)
+    assert s.got == MIN_BUDGET
+    b.time_limit, b.deadline = None, None
+    b.solve(None, None, None)
+    assert s.got is None
 
 
 def test_controller_prepare_refuses_and_apply_keeps_the_history(artifact):

@@ -337,7 +337,7 @@ def test_data_collector_params_file_both_ways(launched, logs):
 # ------------------------------------------------------------------- default chain
 @pytest.mark.slow
 def test_built_in_defaults_track_with_only_hankel_file(logs, artifacts):
-    """m545_sim (lockstep) and deepc_controller with only hankel_file (+ autostart and sim
+    """m545_sim (real time) and deepc_controller with only hankel_file (+ autostart and sim
     time) as separate processes: the recommended profile tracks its circle; SIGINT, inherited
     as ignored, ends it with a zero command."""
     d = domain(21)
@@ -345,7 +345,7 @@ def test_built_in_defaults_track_with_only_hankel_file(logs, artifacts):
     procs = {}
     duration = 15.0  # sim seconds: the 5 s lead-in and half a lap
     try:
-        procs["sim"] = Proc(logs, "m545_sim", ["--ros-args", "-p", "lockstep:=true"], d)
+        procs["sim"] = Proc(logs, "m545_sim", [], d)  # real time, as on the machine
         procs["ctrl"] = Proc(logs, "deepc_controller", [
             "--ros-args", "-p", f"hankel_file:={artifacts['a2']}", "-p", "autostart:=true",
             "-p", "use_sim_time:=true"], d, ignore_sigint=True)  # fmt: skip

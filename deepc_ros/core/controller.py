@@ -12,13 +12,14 @@ ControlLoop decision and the diagnostics values.
 Runtime parameter changes go through `Controller.prepare` (checks the new settings and
 builds what they need, without touching the running loop) and `Controller.apply` (swaps it
 in between two ticks, keeping the measurement history). `TickBudget` turns the period and
-the measured per-tick overhead into the solver's time for each tick.
+the measured per-tick overhead into the deadline of each tick's solve.
 """
 
 from __future__ import annotations
 
 import inspect
 import math
+import time
 from collections import deque
 from dataclasses import dataclass, field
 
@@ -110,12 +111,16 @@ def check_reference(resolved: Resolved) -> None:
 
 
 class TickBudget:
-    """The solver's time per tick: min(time_limit, time to the next tick - overhead - margin).
+    """When a tick's solve must end: the tick's start plus the time to the next tick, minus
+    what the tick still has to do after the solve and a margin.
 
-    The overhead is what a tick spends outside the solver (inputs, reference, loop, publish)
-    plus what the solver overran the budget it was given, measured every tick; the estimate
-    is a high quantile over the last `window` ticks, so a solver that does not stop in time
-    shortens its own next budgets. `margin` covers the jitter of the timer's wake-up.
+    What comes before the solve (inputs, reference, history) is measured in the tick itself:
+    the solver gets the time that is really left (``Controller.tick(deadline=...)``). What
+    comes after it (the plan's bookkeeping, the messages) and how far the solver overran its
+    deadline are measured every tick over the last `window` ticks: the reserve is a high
+    quantile of the first plus the median of the second, at most a quarter period (a solver
+    whose overrun does not shrink with its budget would otherwise starve itself: every budget
+    smaller, every solve a time-out). `margin` covers the jitter of the timer's wake-up.
     """
 
     def __init__(self, period: float, *, margin: float | None = None, window: int = 100,
@@ -123,39 +128,41 @@ class TickBudget:
         self.period = float(period)
         self.margin = max(2e-3, 0.05 * self.period) if margin is None else float(margin)
         self.quantile = float(quantile)
-        self._overheads: deque = deque(maxlen=int(window))
-        self._estimate = 0.0
+        self._after: deque = deque(maxlen=int(window))
+        self._overrun: deque = deque(maxlen=int(window))
+        self._reserve = 0.0
 
     @property
-    def overhead(self) -> float:
-        """The current estimate of the per-tick overhead [s]."""
-        return self._estimate
+    def reserve(self) -> float:
+        """Seconds kept after the solve: the current estimate of post-solve work + overrun."""
+        return self._reserve
 
-    def budget(self, time_limit: float | None = None, available: float | None = None) -> float:
-        """Seconds the solver may use this tick; `available`: time until the next tick if
-        known (a late tick has less), else one period. Never more than what is left."""
+    def deadline(self, start: float, available: float | None = None) -> float:
+        """perf_counter time by which the solve of the tick that started at `start` must end;
+        `available`: time until the next tick if known (a late tick has less), else one
+        period."""
         avail = self.period if available is None else min(float(available), self.period)
-        b = max(avail - self._estimate - self.margin, MIN_BUDGET)
-        return min(b, float(time_limit)) if time_limit else b
+        return start + avail - self._reserve - self.margin
 
-    def record(self, tick_seconds: float, solve_seconds: float = 0.0,
-               budget: float | None = None) -> None:  # fmt: skip
-        """One tick's measurement: its whole time, the solver's part, the budget it had."""
-        solve = solve_seconds if math.isfinite(solve_seconds) else 0.0
-        over = max(tick_seconds - solve, 0.0)
-        if budget is not None:
-            over += max(solve - budget, 0.0)
-        self._overheads.append(over)
-        self._estimate = float(np.quantile(self._overheads, self.quantile))
+    def record(self, solve_end: float, tick_end: float, deadline: float) -> None:
+        """A tick with a solve: when the solve ended, when the tick ended, its deadline."""
+        self._after.append(max(tick_end - solve_end, 0.0))
+        self._overrun.append(max(solve_end - deadline, 0.0))
+        overrun = min(float(np.median(self._overrun)), 0.25 * self.period)
+        self._reserve = float(np.quantile(self._after, self.quantile)) + overrun
 
 
 class _Budgeted:
-    """The solver as the loop sees it: each solve gets the tick's time limit (if the solver
-    takes one; baselines without the keyword run as they are)."""
+    """The solver as the loop sees it: each solve gets the time left to the tick's deadline
+    (at most time_limit, at least MIN_BUDGET) if the solver takes a time limit (baselines
+    without the keyword run as they are); it notes what it gave and when the solve ended."""
 
     def __init__(self, solver):
         self.solver = solver
-        self.time_limit: float | None = None
+        self.time_limit: float | None = None  #: the settings' cap [s]
+        self.deadline: float | None = None  #: perf_counter time the solve must end by
+        self.given: float | None = None  #: the last solve's time limit [s]
+        self.ended: float | None = None  #: perf_counter time the last solve returned
         try:
             params = inspect.signature(solver.solve).parameters
             self._takes_limit = "time_limit" in params
@@ -163,9 +170,17 @@ class _Budgeted:
             self._takes_limit = False
 
     def solve(self, u_ini, y_ini, r, **kwargs):
-        if self._takes_limit and self.time_limit is not None:
-            kwargs["time_limit"] = self.time_limit
-        return self.solver.solve(u_ini, y_ini, r, **kwargs)
+        limit = self.time_limit
+        if self.deadline is not None:
+            left = max(self.deadline - time.perf_counter(), MIN_BUDGET)
+            limit = left if limit is None else min(limit, left)
+        self.given = limit
+        if self._takes_limit and limit is not None:
+            kwargs["time_limit"] = limit
+        try:
+            return self.solver.solve(u_ini, y_ini, r, **kwargs)
+        finally:
+            self.ended = time.perf_counter()
 
     def reset(self):
         reset = getattr(self.solver, "reset", None)
@@ -415,16 +430,17 @@ class Controller:
             )
         return self._reference
 
-    def tick(self, now: float, steady: float, *, budget: float | None = None,
+    def tick(self, now: float, steady: float, *, deadline: float | None = None,
              fault: str = "") -> Tick:  # fmt: skip
         """One control period at ROS time `now` (steady: wall clock): always a command.
 
-        budget: the solver's seconds for this tick (TickBudget; None: the settings'
-        time_limit). fault: a reason to command zero now (e.g. ROS time stopped) -> ERROR,
-        the history restarts."""
+        deadline: perf_counter time by which the solve must end (TickBudget.deadline; None:
+        only the settings' time_limit). fault: a reason to command zero now (e.g. ROS time
+        stopped) -> ERROR, the history restarts."""
         cfg = self.loop_config
-        limit = float(self.resolved.settings["time_limit"]) or None
-        self._budgeted.time_limit = limit if budget is None else budget
+        b = self._budgeted
+        b.time_limit = float(self.resolved.settings["time_limit"]) or None
+        b.deadline, b.given, b.ended = deadline, None, None
         y, age = self._measurement(now, steady)
         ref = self._current_reference(now)
         r = r_now = None
@@ -447,9 +463,13 @@ class Controller:
             r0 = np.array([r[0, outs.index("x")], r[0, outs.index("z")]])
         tick = Tick(res.u, level, message, res.mode, r0, r_now, solution=res.solution)
         tick.values = self._values(res, age, now, r_now)
-        limit = self._budgeted.time_limit
-        tick.values["budget_ms"] = "none" if limit is None else f"{limit * 1e3:.1f}"
+        tick.values["budget_ms"] = "none" if b.given is None else f"{b.given * 1e3:.1f}"
         return tick
+
+    @property
+    def solve_ended(self) -> float | None:
+        """perf_counter time this tick's solve returned (None: no solve)."""
+        return self._budgeted.ended
 
     def _values(self, res, age, now, r_now) -> dict:
         """The /diagnostics key-values of a tick (strings)."""

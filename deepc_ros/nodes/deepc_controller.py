@@ -114,11 +114,16 @@ class DeePCController(Node):
     """Managed node running DeePC at 1/dt Hz on the arm's joint velocity commands.
 
     `solver_factory(data, fields)`: an in-process caller (the baselines' comparison) may
-    inject the solver the controller uses instead of DeePC.
+    inject the solver the controller uses instead of DeePC. `realtime=False`: no wall-clock
+    budget per tick (the solver runs to time_limit, or to its iteration cap with time_limit
+    0), for in-process lockstep runs whose simulator waits for every command, so that their
+    result does not depend on how busy the machine is; `ros2 run` always runs in real time.
     """
 
-    def __init__(self, node_name: str = NODE_NAME, *, solver_factory=None, **kwargs):
+    def __init__(self, node_name: str = NODE_NAME, *, solver_factory=None, realtime=True,
+                 **kwargs):  # fmt: skip
         super().__init__(node_name, **kwargs)
+        self._realtime = bool(realtime)
         self.run_metrics: dict = {}
         self.last_error = ""
         self.controller: Controller | None = None
@@ -139,7 +144,7 @@ class DeePCController(Node):
         self._finalized = False
         self._last_report = None
         self._last_tick: float | None = None  # steady time the last tick ended
-        self._last_watchdog = -math.inf
+        self._clock_stopped = False  # the watchdog is commanding zero every period
         self._activated_at = 0.0
         self._budget: TickBudget | None = None
         self._topics = {"joint_states": "joint_states", "shovel_position": "shovel_position"}
@@ -259,10 +264,10 @@ class DeePCController(Node):
         self.run_metrics = {}
         dt = self.controller.resolved.dt
         self._timer = self.create_timer(dt, self._on_tick)
-        stale = float(self.settings["stale_timeout"])
         self._watchdog = self.create_timer(
-            min(dt, stale) / 4, self._on_watchdog, clock=self._steady
+            self._watchdog_after(), self._on_watchdog, clock=self._steady
         )
+        self._clock_stopped = False
         self._active = True
         self.get_logger().info(f"active: DeePC at {1.0 / dt:.0f} Hz")
         return super().on_activate(state)
@@ -374,27 +379,37 @@ class DeePCController(Node):
         start = time.perf_counter()
         stamp = self.get_clock().now()
         self._apply_pending()
-        budget = self._budget.budget(float(self.settings["time_limit"]) or None,
-                                     self._available())  # fmt: skip
-        tick = self._run_tick(stamp, start=start, budget=budget)
+        deadline = self._budget.deadline(start, self._available()) if self._realtime else None
+        tick = self._run_tick(stamp, start=start, deadline=deadline)
         self._last_tick = time.monotonic()
-        sol = None if tick is None else tick.solution
-        solve = float(getattr(sol, "solve_time", 0.0)) if sol is not None else 0.0
-        self._budget.record(time.perf_counter() - start, solve, budget if sol else None)
+        if self._clock_stopped:  # ROS time runs again
+            self._clock_stopped = False
+            self._watchdog.timer_period_ns = int(self._watchdog_after() * 1e9)
+        self._watchdog.reset()  # it fires only when ticks stop
+        ended = self.controller.solve_ended
+        if tick is not None and deadline is not None and ended is not None:
+            self._budget.record(ended, time.perf_counter(), deadline)
 
-    def _on_watchdog(self) -> None:
-        """Steady clock: no tick for about stale_timeout of wall time while active means ROS
-        time stopped (e.g. the simulator's /clock): a zero command and ERROR every period
-        of wall time until ticks resume."""
-        if not self._active or self._last_tick is None:
-            return
-        now = time.monotonic()
+    def _watchdog_after(self) -> float:
+        """Wall seconds without a tick after which ROS time counts as stopped: a zero
+        command then goes out within stale_timeout of the last tick."""
         dt = self.controller.resolved.dt
         stale = float(self.settings["stale_timeout"])
-        gap = now - self._last_tick
-        if gap < stale - min(dt, stale) / 4 or now - self._last_watchdog < dt - 1e-3:
+        return max(stale - min(dt, stale) / 4, 1e-3)
+
+    def _on_watchdog(self) -> None:
+        """Steady clock, reset by every tick: no tick for about stale_timeout of wall time
+        while active means ROS time stopped (e.g. the simulator's /clock): a zero command
+        and ERROR, then one every period of wall time until ticks resume."""
+        if not self._active or self._last_tick is None:
             return
-        self._last_watchdog = now
+        gap = time.monotonic() - self._last_tick
+        if not self._clock_stopped:
+            if gap < self._watchdog_after() - 1e-3:
+                return
+            self._clock_stopped = True
+            self._watchdog.timer_period_ns = int(self.controller.resolved.dt * 1e9)
+            self._watchdog.reset()
         self._run_tick(
             self.get_clock().now(),
             fault=f"no control tick for {gap:.2f} s of wall time: ROS time stopped "
@@ -419,7 +434,7 @@ class DeePCController(Node):
         values["tick_ms"] = f"{(time.perf_counter() - start) * 1e3:.3f}"  # up to here
         values["steady_s"] = f"{time.monotonic():.6f}"  # when the command went out (wall)
         if self._budget is not None:
-            values["overhead_ms"] = f"{self._budget.overhead * 1e3:.3f}"
+            values["reserve_ms"] = f"{self._budget.reserve * 1e3:.3f}"
         values["warnings"] = tick.message if tick.level > 0 else ""
         if values.get("online_error"):
             self.get_logger().warning(values["online_error"])
