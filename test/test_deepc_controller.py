@@ -152,10 +152,10 @@ class Rig:
         )
         self.probe = rclpy.create_node("probe", context=ctx)
         self.cmd_type = JointState if command_format == "joint_state" else Float64MultiArray
-        self.commands, self.diags, self.refs = [], [], []
+        self.commands, self.diags, self.refs, self._ticks = [], [], [], []
         sub = self.probe.create_subscription
         sub(self.cmd_type, "joint_velocity_commands", self.commands.append, 1000)
-        sub(DiagnosticArray, "/diagnostics", lambda m: self.diags.append(m.status[0]), 1000)
+        sub(DiagnosticArray, "/diagnostics", self._on_diag, 1000)
         sub(PointStamped, "reference_point", self.refs.append, 1000)
         self.clock_pub = self.probe.create_publisher(ClockMsg, "/clock", 10)
         # a driver publishing with SensorDataQoS (best effort) and a reliable one
@@ -184,7 +184,13 @@ class Rig:
     @property
     def ticks(self) -> list:
         """The controller's per-tick statuses (not the steady-clock state reports)."""
-        return [s for s in self.diags if "solver_status" in values_of(s)]
+        return self._ticks
+
+    def _on_diag(self, msg):
+        status = msg.status[0]
+        self.diags.append(status)
+        if any(kv.key == "solver_status" for kv in status.values):
+            self._ticks.append(status)
 
     def drive(self, ticks, corrupt=None, stamp_offset=0.0):
         """Step the simulator `ticks` periods with the controller's commands.
