@@ -193,6 +193,23 @@ class StopSignals:
         return self.received is not None
 
 
+def start_process(argv, usage) -> StopSignals | None:
+    """The start of every node's main: None after printing `usage()` for --help (exit 0,
+    nothing started); else rclpy initialised without its own signal handlers, and the
+    StopSignals the spin loop checks."""
+    import sys
+
+    import rclpy
+    from rclpy.signals import SignalHandlerOptions
+
+    args = sys.argv if argv is None else argv
+    if wants_help(args):
+        print(usage(), end="")
+        return None
+    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+    return StopSignals()
+
+
 def spin_until_stopped(node, stop: StopSignals, done=None, period: float = 0.1) -> None:
     """Spin `node` until a stop signal, the context's shutdown or ``done()``."""
     import rclpy

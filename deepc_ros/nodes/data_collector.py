@@ -23,17 +23,15 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from std_srvs.srv import SetBool
 
 from deepc_ros.bagio.record import RECORD_TOPICS, STORAGES, BagError, BagRecorder
 from deepc_ros.nodes.common import (
-    StopSignals,
     declare_all,
     help_rows,
     help_text,
     spin_until_stopped,
-    wants_help,
+    start_process,
 )
 
 NODE_NAME = "data_collector"
@@ -228,12 +226,9 @@ def usage() -> str:
 def main(argv=None) -> int:
     """Record until SIGINT/SIGTERM (also when SIGINT was inherited ignored); exit 1 with one
     line on a bag or parameter error."""
-    args = sys.argv if argv is None else argv
-    if wants_help(args):
-        print(usage(), end="")
+    stop = start_process(argv, usage)
+    if stop is None:  # --help
         return 0
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = StopSignals()
     node = None
     rc = 0
     try:

@@ -42,7 +42,6 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.lifecycle import Node, State, TransitionCallbackReturn
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
-from rclpy.signals import SignalHandlerOptions
 from rclpy.time import Time
 from sensor_msgs.msg import JointState
 
@@ -62,7 +61,6 @@ from deepc_ros.core.params import (
     check_value,
 )
 from deepc_ros.nodes.common import (
-    StopSignals,
     command_qos,
     command_type,
     flush,
@@ -71,7 +69,7 @@ from deepc_ros.nodes.common import (
     make_point,
     sensor_qos,
     spin_until_stopped,
-    wants_help,
+    start_process,
 )
 from deepc_ros.profiles import default_values
 
@@ -567,12 +565,9 @@ def main(argv=None) -> int:
     command, so SIGINT/SIGTERM only raise a flag here (common.StopSignals) and the loop
     stops the node with the context still up.
     """
-    args = sys.argv if argv is None else argv
-    if wants_help(args):
-        print(usage(), end="")
+    stop = start_process(argv, usage)
+    if stop is None:  # --help
         return 0
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = StopSignals()
     node = None
     code = 0
     try:

@@ -20,14 +20,12 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 from sensor_msgs.msg import JointState
 
 from deepc_ros.core.channels import JOINT_NAMES, joint_indices
 from deepc_ros.core.excitation import Excitation, ExcitationConfig
 from deepc_ros.nodes.common import (
     COMMAND_FORMATS,
-    StopSignals,
     command_qos,
     command_type,
     declare_all,
@@ -39,7 +37,7 @@ from deepc_ros.nodes.common import (
     point_xz,
     sensor_qos,
     spin_until_stopped,
-    wants_help,
+    start_process,
 )
 
 NODE_NAME = "excitation"
@@ -269,12 +267,9 @@ def main(argv=None) -> int:
     go out, so SIGINT/SIGTERM only raise a flag here (common.StopSignals; also when SIGINT was
     inherited ignored) and the zero command goes out with the context still up.
     """
-    args = sys.argv if argv is None else argv
-    if wants_help(args):
-        print(usage(), end="")
+    stop = start_process(argv, usage)
+    if stop is None:  # --help
         return 0
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = StopSignals()
     node = None
     rc = 0
     try:

@@ -27,14 +27,12 @@ from rclpy.exceptions import ParameterException
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
-from rclpy.signals import SignalHandlerOptions
 from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import Imu, JointState
 from std_srvs.srv import Trigger
 
 from deepc_ros.core.channels import ACTIVE_JOINTS, JOINT_NAMES
 from deepc_ros.nodes.common import (
-    StopSignals,
     command_type,
     command_velocities,
     declare_all,
@@ -43,7 +41,7 @@ from deepc_ros.nodes.common import (
     make_point,
     spin_until_stopped,
     stamp_from_seconds,
-    wants_help,
+    start_process,
 )
 from deepc_ros.sim.m545 import M545Measurement, M545Params, M545Sim
 
@@ -261,12 +259,9 @@ def usage() -> str:
 def main(argv=None) -> int:
     """Entry point: spin the simulator node until SIGINT/SIGTERM (also when SIGINT was
     inherited ignored) or shutdown; exit 1 with one line on a bad parameter."""
-    args = sys.argv if argv is None else argv
-    if wants_help(args):
-        print(usage(), end="")
+    stop = start_process(argv, usage)
+    if stop is None:  # --help
         return 0
-    rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
-    stop = StopSignals()
     try:
         node = M545SimNode()
     except (ValueError, ParameterException) as err:
