@@ -687,8 +687,7 @@ def test_status_at_one_hertz_while_unconfigured_inactive_and_waiting_for_ros_tim
 def test_stopped_clock_gives_zero_and_error_on_the_steady_clock_then_recovers(
     rig_factory, artifact
 ):
-    rig = rig_factory(controller_params(artifact, autostart=True, stale_timeout=0.5),
-                      lockstep=False)  # fmt: skip
+    rig = rig_factory(controller_params(artifact, autostart=True), lockstep=False)
     rig.drive(T_INI + 5)
     assert np.any(rig.velocities(rig.commands[-1]) != 0.0)
     frozen = rig.commands[-1].header.stamp

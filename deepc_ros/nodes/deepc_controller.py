@@ -84,6 +84,8 @@ _TYPES = {
 }
 #: Seconds between /diagnostics statuses while the node is not ticking.
 STATUS_PERIOD = 1.0
+#: Seconds between log lines of a loop whose state keeps changing at the same level.
+LOG_PERIOD = 1.0
 
 
 def descriptor_of(spec, read_only: bool | None = None) -> ParameterDescriptor:
@@ -141,6 +143,7 @@ class DeePCController(Node):
         self._active = False
         self._finalized = False
         self._last_report = None
+        self._logged, self._logged_at, self._changes = ("", -1), -math.inf, 0
         self._last_tick: float | None = None  # steady time the last tick ended
         self._clock_stopped = False  # the watchdog is commanding zero every period
         self._activated_at = 0.0
@@ -257,6 +260,7 @@ class DeePCController(Node):
         self._apply_pending()
         self.controller.start(self._now(), time.monotonic())
         self._last_report = None
+        self._logged, self._logged_at, self._changes = ("", -1), -math.inf, 0
         self._last_tick = None
         self._activated_at = time.monotonic()
         self.run_metrics = {}
@@ -489,17 +493,27 @@ class DeePCController(Node):
         self._publish_status(level, msg, {"state": state, "mode": state})
 
     def _log_change(self, tick) -> None:
-        """Log WARN/ERROR when the loop's mode or level changes (not every tick)."""
+        """Log when the loop's mode or level changes: at once when the level rises, else at
+        most one line per LOG_PERIOD (a flapping loop gives a line a second saying how
+        often it changed, and its latest state)."""
         key = (tick.mode, tick.level)
-        if key == self._last_report:
+        if key != self._last_report:
+            self._last_report = key
+            self._changes += 1
+        if key == self._logged:
             return
-        self._last_report = key
+        now = time.monotonic()
+        if tick.level <= self._logged[1] and now - self._logged_at < LOG_PERIOD:
+            return
+        more = self._changes - 1
+        text = tick.message + (f" ({more} more changes since the last line)" if more else "")
+        self._logged, self._logged_at, self._changes = key, now, 0
         if tick.level >= 2:
-            self.get_logger().error(tick.message)
+            self.get_logger().error(text)
         elif tick.level == 1:
-            self.get_logger().warning(tick.message)
+            self.get_logger().warning(text)
         else:
-            self.get_logger().info(f"{tick.mode}: {tick.message}")
+            self.get_logger().info(f"{tick.mode}: {text}")
 
     def _stop(self) -> None:
         """Cancel the timers, publish a zero command, keep and log the run metrics."""
