@@ -13,6 +13,7 @@ each to the best certified cost is reported. Times are per solve, in ms.
 Run:  .venv/bin/python benchmarks/bench_solver.py [--members 0,1,...|lti:K|arm|m545_2dof]
       [--steps S] [--baseline-steps B] [--problem thesis|quadratic] [--solver NAME]
       [--blas-threads K] [--osqp-eps E] [--refine-eps E] [--time-limit S] [--seed K]
+      [--accuracy K]
 Prints one Markdown table, one row per member, and a summary line (docs/solver.md).
 """
 
@@ -202,7 +203,7 @@ def m545_member(dof: int, t_ini: int, n: int, columns: int) -> Member:
 
 # ---------------------------------------------------------------------- baselines
 class CvxpyBaseline:
-    """The same problem (DESIGN.md s. 4, or the quadratic one) in CVXPY with Parameters."""
+    """The same problem (docs/design.md section 5, or the quadratic one) in CVXPY."""
 
     def __init__(self, ctrl: DeePC, solver: str):
         import cvxpy as cp
@@ -290,7 +291,9 @@ def closed_loop(member: Member, cfg: DeePCConfig, steps: int):
     recs, inst = [], []
     for k in range(steps):
         call = (np.array(hu[-t:]), np.array(hy[-t:]), member.reference(k))
+        c0 = time.thread_time()
         sol = ctrl.solve(*call)
+        sol.info["cpu_time"] = time.thread_time() - c0  # this thread's CPU: no preemption
         recs.append(sol)
         inst.append(call)
         u0 = sol.u[0] if sol.ok else np.zeros(m)
@@ -298,6 +301,45 @@ def closed_loop(member: Member, cfg: DeePCConfig, steps: int):
         hu.append(u0)
         plant.step(u0)
     return recs, inst, ctrl
+
+
+def optimum_on_active_set(qp, v):
+    """test/deepc_reference.optimum_on_active_set (the extended-precision optimum on qp's
+    active set)."""
+    import os
+
+    sys.path.insert(0, os.path.join(os.path.dirname(os.path.abspath(__file__)), "..", "test"))
+    from deepc_reference import optimum_on_active_set as reference
+
+    return reference(qp, v)
+
+
+def plan_error_of(ctrl, call, sol) -> float:
+    """Distance of a quadratic back-end's plan `sol` for `call` to the extended-precision
+    optimum on the active set it ended with: nan when the call was not solved by the
+    active-set method (or no long double), inf when that active set is not optimal."""
+    qp = getattr(ctrl.backend, "main", {}).get("fast")
+    if qp is None or sol.info.get("quadratic") != "solved":
+        return math.nan
+    u_ini, y_ini, r, u_ref = ctrl._check_inputs(*call)
+    out = optimum_on_active_set(qp, ctrl.backend.vectors(u_ini, y_ini, r, None, u_ref))
+    if out is None:
+        return math.nan
+    if not out[1]:
+        return math.inf
+    u = (ctrl.data.Uf.astype(np.longdouble) @ out[0]).astype(float).reshape(sol.u.shape)
+    return float(np.abs(np.clip(u, ctrl.u_min, ctrl.u_max) - sol.u).max())
+
+
+def plan_error(member: Member, cfg: DeePCConfig, inst, every: int) -> float:
+    """The largest `plan_error_of` over every `every`-th call of a replay of the loop."""
+    ctrl = DeePC(member.data, cfg)
+    errs = [math.nan]
+    for k, call in enumerate(inst):
+        sol = ctrl.solve(*call)
+        if k % every == 0:
+            errs.append(plan_error_of(ctrl, call, sol))
+    return float(np.nanmax(errs)) if np.isfinite(errs).any() else math.nan
 
 
 def pct(times, q):
@@ -320,6 +362,7 @@ def run_member(member: Member, args) -> dict:
     cfg = DeePCConfig(**kw)
     recs, inst, ctrl = closed_loop(member, cfg, args.steps)
     times = [s.solve_time for s in recs[args.warmup :]]
+    cpu = [s.info["cpu_time"] for s in recs[args.warmup :]]
     nb = min(args.baseline_steps, len(inst))
     base = {}
     for solver in ("OSQP", "CLARABEL") if nb else ():
@@ -342,6 +385,8 @@ def run_member(member: Member, args) -> dict:
         desc=member.desc,
         med=pct(times, 50),
         p99=pct(times, 99),
+        cpu_p99=pct(cpu, 99),
+        err=plan_error(member, cfg, inst, args.accuracy) if args.accuracy else math.nan,
         max=pct(times, 100),
         statuses=counts(s.status for s in recs),
         gap=gap([s.cost for s in recs[:nb]]),
@@ -396,6 +441,12 @@ def main(argv=None):
     ap.add_argument("--refine-eps", type=float, default=0.0)
     ap.add_argument("--time-limit", type=float, default=None)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument(
+        "--accuracy",
+        type=int,
+        default=0,
+        help="quadratic back-end: plan error vs extended precision on every K-th step (0: off)",
+    )
     args = ap.parse_args(argv)
     warnings.filterwarnings("ignore", message="Solution may be inaccurate")
     print(
@@ -403,19 +454,19 @@ def main(argv=None):
         f"steps {args.steps} (first {args.warmup} not timed), baselines on {args.baseline_steps}"
     )
     print(
-        "| member | instance | ours median / p99 / max ms | statuses | routes | IPM it (med) "
-        "| faces (max) | gap ours | CVXPY+OSQP med / max ms | its statuses | gap | "
-        "CVXPY+Clarabel med ms | gap | x OSQP (median, worst step) |"
+        "| member | instance | ours median / p99 / max ms | CPU p99 ms | statuses | routes "
+        "| IPM it (med) | faces (max) | gap ours | plan error | CVXPY+OSQP med / max ms "
+        "| its statuses | gap | CVXPY+Clarabel med ms | gap | x OSQP (median, worst step) |"
     )
-    print("|" + "---|" * 14)
+    print("|" + "---|" * 16)
     rows = []
     for mem in members(args.members, args.seed):
         row = run_member(mem, args)
         rows.append(row)
         print(
             f"| {row['name']} | {row['desc']} | {row['med']:.1f} / {row['p99']:.1f} / "
-            f"{row['max']:.1f} | {row['statuses']} | {row['routes']} | {row['iters']} | "
-            f"{row['faces']} | {row['gap']:.1e} | "
+            f"{row['max']:.1f} | {row['cpu_p99']:.1f} | {row['statuses']} | {row['routes']} | "
+            f"{row['iters']} | {row['faces']} | {row['gap']:.1e} | {row['err']:.1e} | "
             f"{row.get('OSQP_med', math.nan):.1f} / {row.get('OSQP_max', math.nan):.1f} | "
             f"{row.get('OSQP_st', '-')} | {row.get('OSQP_gap', math.nan):.1e} | "
             f"{row.get('CLARABEL_med', math.nan):.1f} | {row.get('CLARABEL_gap', math.nan):.1e} "

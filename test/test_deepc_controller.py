@@ -107,7 +107,6 @@ def controller_params(path, **overrides) -> dict:
         "reference.lead_in": LEAD_IN,
         "u_min": [-U_MAX],
         "u_max": [U_MAX],
-        "lambda_g": 30.0,  # TODO(robustness): the profile's 3.0 diverges on these data
         # the test is the clock: a pause of the test process must not look like a dead /clock
         "stale_timeout": 1.0,
         "use_sim_time": True,

@@ -25,6 +25,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from deepc_ros.core.artifact import coverage_for
 from deepc_ros.core.channels import JOINT_NAMES, JOINT_UNITS, POINT_NAMES
 from deepc_ros.core.control_loop import WARN, ControlLoop, JointHold, LoopConfig
 from deepc_ros.core.deepc import DeePC, DeePCConfig
@@ -89,9 +90,10 @@ def artifact_facts(data: HankelData) -> dict:
 def build_solver(resolved: Resolved, data: HankelData):
     """The DeePC solver of these settings (OnlineDeePC with an online window)."""
     cfg = DeePCConfig(**resolved.deepc_fields())
-    window = resolved.online_window
-    if window:
-        return OnlineDeePC(data, cfg, window, int(resolved.settings["online.every"]))
+    s = resolved.settings
+    window, select = resolved.online_window, int(s["online.select"])
+    if window or 0 < select < data.columns:
+        return OnlineDeePC(data, cfg, window, int(s["online.every"]), select)
     return DeePC(data, cfg)
 
 
@@ -265,6 +267,11 @@ class Controller:
         )
         self.loop = ControlLoop(self._budgeted, self.loop_config)
         self._path: TimedPath | None = None
+        #: how much of the built-in circle the artifact's data cover (None: no circle, or an
+        #: artifact without recorded positions); the node warns when it is not ok
+        self.coverage = None
+        if s["reference.type"] == "circle":
+            self.coverage = coverage_for(data, CircleReference(**resolved.circle()))
         self.start(0.0, 0.0)
 
     # ------------------------------------------------------------------ lifecycle

@@ -11,7 +11,14 @@ from dataclasses import replace
 from pathlib import Path
 
 from deepc_ros.core import baselines
-from deepc_ros.core.artifact import DEFAULT_AUTO_WINDOWS, BuildConfig, BuildError, build_result
+from deepc_ros.core.artifact import (
+    COVERAGE_STOP,
+    DEFAULT_AUTO_WINDOWS,
+    BuildConfig,
+    BuildError,
+    build_result,
+    coverage_for,
+)
 from deepc_ros.core.hankel import HankelData
 from deepc_ros.experiment import closed_loop
 from deepc_ros.experiment.collect import collect
@@ -47,6 +54,8 @@ def build_settings(sc: Scenario, values: dict) -> dict:
         "auto_windows": DEFAULT_AUTO_WINDOWS,
         "smooth_outputs_hz": NOISY_SMOOTH_OUTPUTS_HZ if sc.noise > 0 else None,
     }
+    if int(values.get("online.select") or 0):  # the controller picks its columns itself
+        out.update(windows=(":",), auto_windows=None)
     default = builder_horizons()
     for key, d in zip(("t_ini", "n"), default, strict=True):
         out[key] = int(values.get(key) or 0) or d
@@ -87,6 +96,10 @@ def run_scenario(
         series, bag = collect(sc, None if out is None else out / "collect")
         bags = ([series], [str(bag) if bag else "simulation"])
     data = build(sc, bags[0], bags[1], values, None if out is None else out / "hankel.npz")
+    verdict = coverage_for(data, sc.reference(), frozen=sc.frozen(tracking=True))
+    # shovel space decides: in 4-DOF joint space also asks for the held posture (strict)
+    if verdict is not None and verdict.shovel < COVERAGE_STOP:
+        raise ScenarioError(f"the data cannot serve this reference: {verdict.warning()}")
 
     def step(label):
         return progress(label, sc.duration) if progress else None
