@@ -8,7 +8,7 @@ HankelData.from_trajectories, in the row convention of build_hankel ('same': y_k
 before u_k acts).
 
 Documented bound: the 2-DOF closed loop on a circle of radius 0.5 m, period 20 s about
-(5.5, 0.5) m (4 s lead-in, one lap, T = 250, T_ini = N = 20, lambda_g = 30) reaches
+(5.5, 0.5) m (4 s lead-in, one lap, T = 250, T_ini = N = 20, the profile's weights) reaches
 c_prec < 0.10 m and e_max < 0.25 m over the run, lead-in included. Measured here: c_prec
 0.028 m, e_max 0.120 m (deterministic in lockstep); 0.03-0.05 m on other data seeds.
 """
@@ -603,15 +603,16 @@ def test_runtime_changes_applied_at_the_next_tick_or_refused_with_a_reason(rig_f
     assert "read-only" in refused(t_ini=10)
     assert "read at configure" in refused(hankel_file="/tmp/other.npz")
     assert "read at configure" in refused(online__columns=4)
-    assert ctrl.get_parameter("lambda_g").value == 30.0
+    before = ctrl.get_parameter("lambda_g").value
+    assert before == solver.config.lambda_g
     assert ctrl.controller.solver is solver and ctrl._pending is None
     # accepted: applied at the next tick, history kept, reference re-anchored at the shovel
-    assert refused(lambda_g=5.0, u_max=[0.3], reference__radius=0.3) == ""
+    assert refused(lambda_g=2 * before, u_max=[0.3], reference__radius=0.3) == ""
     assert ctrl.controller.solver is solver  # not yet: at the next tick
     rig.drive(1)
     c = ctrl.controller
     point = c._point.value  # the shovel's point at that tick
-    assert c.solver is not solver and c.solver.config.lambda_g == 5.0
+    assert c.solver is not solver and c.solver.config.lambda_g == 2 * before
     assert c.loop.cfg.u_max.tolist() == [0.3, 0.3] and c.loop.history_ready
     assert values_of(rig.ticks[-1])["mode"] == "deepc"  # no refill: the history stayed
     assert c._reference.radius == 0.3

@@ -29,7 +29,7 @@ from rosgraph_msgs.msg import Clock as ClockMsg
 from sensor_msgs.msg import JointState
 
 from deepc_ros.core.channels import JOINT_NAMES
-from deepc_ros.profiles import read_profile
+from deepc_ros.profiles import default_values, read_profile
 
 pytestmark = pytest.mark.ros
 ROOT = Path(__file__).resolve().parents[1]
@@ -393,7 +393,8 @@ def test_help_prints_usage_and_exits_0_without_starting_anything(tmp_path):
         if name in words:
             assert f"  {words[name]} (" in outs[name], outs[name]
     # the controller's defaults are the recommended profile's
-    assert "  lambda_g (double, 3.0): " in outs["deepc_controller"]
+    lambda_g = default_values()["lambda_g"]
+    assert f"  lambda_g (double, {lambda_g}): " in outs["deepc_controller"]
     assert '  problem (string, configure, "quadratic"): ' in outs["deepc_controller"]
     assert list(tmp_path.iterdir()) == []  # no bag, no file
 

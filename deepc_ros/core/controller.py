@@ -270,7 +270,7 @@ class Controller:
         #: how much of the built-in circle the artifact's data cover (None: no circle, or an
         #: artifact without recorded positions); the node warns when it is not ok
         self.coverage = None
-        if s["reference.type"] == "circle":
+        if resolved.settings["reference.type"] == "circle":
             self.coverage = coverage_for(data, CircleReference(**resolved.circle()))
         self.start(0.0, 0.0)
 
