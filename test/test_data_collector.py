@@ -40,6 +40,14 @@ def ctx():
     rclpy.try_shutdown(context=context)
 
 
+def output_of(proc) -> tuple:
+    """The process's (stdout, stderr) for a failure message; killed first if still running,
+    so a failing assertion never waits for a process that does not end."""
+    if proc.poll() is None:
+        proc.kill()
+    return proc.communicate(timeout=10)
+
+
 @pytest.fixture
 def spawn():
     """Start a process; any still running at the end of the test is killed (never leaked)."""
@@ -150,7 +158,7 @@ def talk_until_recorded(ctx, proc, seconds):
     ex.add_node(talker)
     deadline = time.monotonic() + 15.0
     while talker.js.get_subscription_count() < 1:
-        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        assert proc.poll() is None and time.monotonic() < deadline, output_of(proc)
         spin_for(ex, 0.05)
     spin_for(ex, seconds, talker.publish)
     return talker, ex
@@ -274,14 +282,14 @@ def test_excitation_process_ends_with_a_zero_command(ctx, spawn, end):
     ex.add_node(plant)
     deadline = time.monotonic() + 15.0
     while not got:
-        assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+        assert proc.poll() is None and time.monotonic() < deadline, output_of(proc)
         spin_for(ex, 0.05, talker)
     if end == "sigterm":
         spin_for(ex, 1.5, talker)
         proc.send_signal(signal.SIGTERM)
     else:
         spin_for(ex, 3.5, talker)
-    assert proc.wait(timeout=10) == 0, proc.communicate()
+    assert proc.wait(timeout=10) == 0, output_of(proc)
     spin_for(ex, 0.3)
     u = np.array(got)
     assert u.shape[1] == 2 and np.abs(u).max() > 0.005  # boom, dipper excited
