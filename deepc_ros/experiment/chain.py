@@ -23,6 +23,7 @@ from deepc_ros.core.hankel import HankelData
 from deepc_ros.experiment import closed_loop
 from deepc_ros.experiment.collect import collect
 from deepc_ros.experiment.scenario import (
+    ENCODER_SMOOTH_OUTPUTS_HZ,
     NOISY_SMOOTH_OUTPUTS_HZ,
     Scenario,
     ScenarioError,
@@ -52,7 +53,13 @@ def build_settings(sc: Scenario, values: dict) -> dict:
         "outputs": ("x", "z"),
         "reference": sc.reference(),
         "auto_windows": DEFAULT_AUTO_WINDOWS,
-        "smooth_outputs_hz": NOISY_SMOOTH_OUTPUTS_HZ if sc.noise > 0 else None,
+        "smooth_outputs_hz": (
+            NOISY_SMOOTH_OUTPUTS_HZ
+            if sc.noise > 0
+            else ENCODER_SMOOTH_OUTPUTS_HZ
+            if sc.encoders
+            else None
+        ),
     }
     if int(values.get("online.select") or 0):  # the controller picks its columns itself
         out.update(windows=(":",), auto_windows=None)

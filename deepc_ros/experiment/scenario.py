@@ -31,6 +31,9 @@ REACH_MARGIN = 0.05
 FROZEN = (NOMINAL_TELESCOPE, NOMINAL_SHOVEL)
 #: Output smoothing of build_hankel (--smooth-outputs, Hz) when the sensors are noisy.
 NOISY_SMOOTH_OUTPUTS_HZ = 0.7
+#: The same for the machine's sensors (encoders with quantization): the shovel point through
+#: the kinematics carries their steps, which the build smooths away above this cutoff.
+ENCODER_SMOOTH_OUTPUTS_HZ = 1.0
 
 
 class ScenarioError(ValueError):
