@@ -144,13 +144,29 @@ def table(records, dof) -> str:
         if "runs" in r and len(r["runs"]) > 1:
             extra = " (" + ", ".join(f"{k} {v['c_prec']:.3f}" for k, v in r["runs"].items()
                                     if k != "DeePC") + ")"  # fmt: skip
+        radius = "-" if s.get("path") else f"{s['radius']:.2f}"
         rows.append(
             f"| {r['index']} | {r['kind']} | ({c[0]:.2f}, {c[1]:.2f}) | "
-            f"{s['radius'] if not s.get('path') else '-'} | {s['period']:.1f} | {s['seed']} | "
+            f"{radius} | {s['period']:.1f} | {s['seed']} | "
             f"{m.get('c_prec', math.nan):.4f}{extra} | {m.get('e_max', math.nan):.4f} | "
             f"{m.get('band_energy_1_2hz', math.nan):.3g} | {verdict(r, dof)} |"
         )
     return "\n".join(rows)
+
+
+def _commit() -> str:
+    """The checkout's commit (+dirty with uncommitted changes), for the results pages."""
+    import subprocess
+
+    root = Path(__file__).resolve().parents[1]
+    try:
+        sha = subprocess.run(["git", "rev-parse", "--short", "HEAD"], cwd=root, text=True,
+                             capture_output=True, check=True).stdout.strip()  # fmt: skip
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=root,
+                               text=True, capture_output=True).stdout.strip()  # fmt: skip
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+    return sha + ("+dirty" if dirty else "")
 
 
 def summary(records, dof) -> dict:
@@ -223,8 +239,13 @@ def main(argv=None) -> int:
         help="candidate Hankel window counts of the build (default: the chain's)",
     )
     p.add_argument("--hr-y", type=float, default=None, help="output Hankel ratio of the build")
-    p.add_argument("--smooth-outputs", type=float, default=None, metavar="HZ",
-                   help="zero-phase low-pass of the recorded outputs before the build")
+    p.add_argument(
+        "--smooth-outputs",
+        type=float,
+        default=None,
+        metavar="HZ",
+        help="zero-phase low-pass of the recorded outputs before the build",
+    )
     p.add_argument("--compare", action="store_true", help="also run ARX-MPC and PID")
     p.add_argument("--jobs", type=int, default=2)
     p.add_argument("--out", default=None, help="directory for suite.json/.md/.png")
@@ -271,10 +292,14 @@ def main(argv=None) -> int:
     if args.out:
         out = Path(args.out)
         out.mkdir(parents=True, exist_ok=True)
-        doc = {"title": title, "argv": sys.argv[1:], "summary": s, "wall_s": wall,
-               "records": records}  # fmt: skip
+        doc = {"title": title, "commit": _commit(), "argv": sys.argv[1:], "summary": s,
+               "wall_s": wall, "records": records}  # fmt: skip
         (out / "suite.json").write_text(json.dumps(doc, indent=1, default=str) + "\n")
-        (out / "suite.md").write_text(f"{title}\n\n{table(records, args.dof)}\n")
+        command = " ".join(["benchmarks/suite.py", *(argv if argv is not None else sys.argv[1:])])
+        (out / "suite.md").write_text(
+            f"{title}\n\ncommit {doc['commit']}: `{command}`\n\n"
+            f"{table(records, args.dof)}\n\n{line}\n"
+        )
         plot(records, args.dof, out / "suite.png", title)
     return 0
 
