@@ -29,7 +29,7 @@ $(STAMP): requirements.txt requirements-dev.txt setup.py package.xml
 	@touch $@
 
 test: venv
-	$(PY) -m pytest
+	$(PY) -m pytest -n 2 --dist loadfile
 
 test-fast: venv
 	$(PY) -m pytest -m "not slow"

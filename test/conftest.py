@@ -7,6 +7,11 @@ os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
 # A distinct domain per test process, so parallel runs (or a developer's running nodes)
 # never see each other's topics. Domains 1..100 are valid for Fast DDS on Linux.
 os.environ.setdefault("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
+# Under pytest-xdist (make test) the workers inherit the controlling process's domain: each
+# takes the next one of that range, so the workers of one run never share a domain.
+if os.environ.get("PYTEST_XDIST_WORKER", "").startswith("gw"):
+    _index = int(os.environ["PYTEST_XDIST_WORKER"][2:])
+    os.environ["ROS_DOMAIN_ID"] = str(1 + (int(os.environ["ROS_DOMAIN_ID"]) - 1 + _index) % 100)
 os.environ.setdefault("MPLBACKEND", "Agg")
 # One BLAS thread: the problems are small, and a multi-threaded OpenBLAS on a shared 2-core
 # machine is up to 20x slower (measured). Must happen before numpy is imported.
