@@ -136,7 +136,8 @@ def optuna_objective(ev: Evaluator, t_ini_choices):
             "lambda_u": trial.suggest_float("lambda_u", 0.1, 1000.0, log=True),
             "lambda_a": trial.suggest_float("lambda_a", 0.01, 100.0, log=True),
         }
-        rec = ev(params, ev.sc.build.get("hr_y", 2.5), f"trial {trial.number}")
+        hr_y = float(ev.sc.build.get("hr_y", 2.5))
+        rec = ev(params, hr_y, f"trial {trial.number}")
         m = rec["metrics"]
         t99 = m.get("t_solve_p99", math.inf)
         trial.set_constraint(BUDGET_CONSTRAINT, float(min(t99 - ev.budget, 1e9)))
@@ -144,6 +145,7 @@ def optuna_objective(ev: Evaluator, t_ini_choices):
         trial.set_user_attr("metrics", {k: v for k, v in m.items() if not isinstance(v, dict)})
         trial.set_user_attr("artifact", rec.get("artifact"))
         trial.set_user_attr("params", rec["params"])
+        trial.set_user_attr("hr_y", hr_y)
         c = c_prec_of(rec)
         return c if math.isfinite(c) else 1e3
 

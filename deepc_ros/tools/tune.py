@@ -187,6 +187,28 @@ def run_procedure(args) -> dict:
     return best
 
 
+def open_storage(url: str, attempts: int = 6):
+    """The Optuna RDB storage at `url`.
+
+    Machines (or workers) that start at once race to create the schema; on PostgreSQL the
+    loser's CREATE TABLE fails with a unique violation in the catalog. It retries: by then
+    the tables exist and only need checking.
+    """
+    import time
+
+    import optuna
+    import sqlalchemy.exc
+
+    for attempt in range(attempts):
+        try:
+            return optuna.storages.RDBStorage(url)
+        except (sqlalchemy.exc.IntegrityError, sqlalchemy.exc.ProgrammingError):
+            if attempt == attempts - 1:
+                raise
+            time.sleep(0.2 * (attempt + 1))
+    raise AssertionError("unreachable")
+
+
 def _worker(config: dict, n_trials: int) -> None:
     """One worker process: trials of the shared study on the common storage."""
     import optuna
@@ -196,7 +218,7 @@ def _worker(config: dict, n_trials: int) -> None:
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     args = argparse.Namespace(**config)
     ev, _ = _prepare(args)
-    study = optuna.load_study(study_name=args.study, storage=args.storage)
+    study = optuna.load_study(study_name=args.study, storage=open_storage(args.storage))
     study.optimize(optuna_objective(ev, args.t_ini), n_trials=n_trials)
 
 
@@ -211,7 +233,8 @@ def run_optuna(args) -> dict:
     ev, out = _prepare(args)  # collects once, before the workers start
     storage = args.storage or f"sqlite:///{(out / 'optuna.db').resolve()}"
     sampler = optuna.samplers.TPESampler(seed=args.seed)
-    optuna.create_study(study_name=args.study, storage=storage, sampler=sampler,
+    rdb = open_storage(storage)
+    optuna.create_study(study_name=args.study, storage=rdb, sampler=sampler,
                         direction="minimize", load_if_exists=True)  # fmt: skip
     config = {**vars(args), "storage": storage, "quiet": True}
     if args.workers <= 1:
@@ -227,12 +250,19 @@ def run_optuna(args) -> dict:
         bad = [p.exitcode for p in procs if p.exitcode != 0]
         if bad:
             raise RuntimeError(f"{len(bad)} optuna worker(s) failed (exit codes {bad})")
-    study = optuna.load_study(study_name=args.study, storage=storage)
+    study = optuna.load_study(study_name=args.study, storage=rdb)
     t = best_trial(study)
     if t is None:
         raise RuntimeError("no optuna trial completed")
-    rec = {"params": t.user_attrs["params"], "metrics": t.user_attrs["metrics"],
-           "artifact": t.user_attrs.get("artifact"), "trial": t.number}  # fmt: skip
+    params = t.user_attrs["params"]
+    # the best trial may have run on another machine: its artifact path is that machine's,
+    # so best.yaml names this machine's build of the same artifact (same data, same sizes)
+    artifact = t.user_attrs.get("artifact")
+    if artifact:
+        artifact = str(ev.artifact(params["t_ini"], params["n"],
+                                   t.user_attrs.get("hr_y", 2.5))[1])  # fmt: skip
+    rec = {"params": params, "metrics": t.user_attrs["metrics"], "artifact": artifact,
+           "trial": t.number, "trial_artifact": t.user_attrs.get("artifact")}  # fmt: skip
     write_best(out, rec)
     trials = [{"number": x.number, "value": x.value, "params": x.params,
                "pid": x.user_attrs.get("pid")} for x in study.trials]  # fmt: skip
