@@ -52,6 +52,7 @@ DEFAULT_OUT = ROOT / "docs" / "results" / "thesis_figures"
 STEPS = {"m545": 350, "two_link": 200}
 SIGMA_STEP = 75  #: the time step whose ||sigma||_1 Fig. 5.7 shows
 NOISE_5_6 = 0.02  #: eta of (5.9) in Fig. 5.6
+SIGMA_FLOOR = 1e-10  #: where Fig. 5.7's log axis shows an exact ||sigma||_1 = 0
 
 #: The thesis's statements the plots are put beside (quoted in the results page).
 THESIS = {
@@ -424,8 +425,11 @@ def plot_sweep(fig: str, recs: list[dict], out: Path) -> None:
             ax.set(xlabel="λ_g (leftmost point: λ_g = 0)", ylabel="c_prec [m]")
             ax.axvline(1e3, color="g", ls=":", label="thesis sweet spot 1e3")
             ax.axvline(5e3, color="r", ls=":", label="thesis over-reg. 5e3")
-        else:
-            _band(ax, aggregate(rs, "sigma_l1_k75"), "o-", "C0", "‖σ‖₁ at k = 75")
+        else:  # an exact zero (sigma unused) is drawn at SIGMA_FLOOR on the log axis
+            sig = [{**r, "sigma_l1_k75": max(r.get("sigma_l1_k75", math.nan), SIGMA_FLOOR)}
+                   for r in rs]  # fmt: skip
+            _band(ax, aggregate(sig, "sigma_l1_k75"), "o-", "C0",
+                  f"‖σ‖₁ at k = 75 (0 drawn at {SIGMA_FLOOR:g})")  # fmt: skip
             ax.set(xscale="log", yscale="log", xlabel="λ_y", ylabel="‖σ‖₁ at k = 75")
             ax2 = ax.twinx()
             _band(ax2, c, "s--", "C1", "c_prec")
@@ -494,9 +498,18 @@ def main(argv=None) -> int:
     p.add_argument("--plants", default=None, help="two_link,m545 (default both; --quick: "
                    "two_link)")  # fmt: skip
     p.add_argument("--out", default=str(DEFAULT_OUT))
+    p.add_argument("--replot", action="store_true",
+                   help="redraw plots and tables from DIR/thesis_figures.json")  # fmt: skip
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.replot:
+        recs = json.loads((out / "thesis_figures.json").read_text())["runs"]
+        for fig in sorted({r["fig"] for r in recs}):
+            rs = [r for r in recs if r["fig"] == fig]
+            plot_sweep(fig, rs, out)
+            print(f"\nFig. {fig} (thesis: {THESIS[fig]})\n{table(fig, rs)}")
+        return 0
     figs = [f.strip() for f in args.only.split(",") if f.strip()]
     plants = (args.plants or ("two_link" if args.quick else "two_link,m545")).split(",")
     t0 = time.perf_counter()
