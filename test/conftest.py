@@ -1,6 +1,9 @@
 """Test-wide setup: keep DDS on this machine and give each test process its own domain."""
 
+import itertools
 import os
+
+import pytest
 
 # Must be set before any rclpy.init() (docs/design.md section 11).
 os.environ["ROS_AUTOMATIC_DISCOVERY_RANGE"] = "LOCALHOST"
@@ -17,3 +20,21 @@ os.environ.setdefault("MPLBACKEND", "Agg")
 # machine is up to 20x slower (measured). Must happen before numpy is imported.
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+
+# Fast DDS's shared-memory transport (rmw_fastrtps always adds it under LOCALHOST) keeps an
+# interprocess mutex per participant port in /dev/shm. A process killed with SIGKILL while it
+# holds one leaves it locked, and the next participant that takes that port number in the same
+# domain waits forever (a CI run hung this way for over an hour after the kill -9 tests). Tests
+# that SIGKILL ROS processes therefore run in a domain of their own, used by nothing else.
+_WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:] or 0)
+_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+_PRIVATE = itertools.count()
+PRIVATE_DOMAINS = range(101, 166)  # test_executables takes 166..232
+
+
+@pytest.fixture
+def private_domain() -> int:
+    """A ROS domain that no other test of this run uses (never one of conftest's 1..100)."""
+    k = _WORKER + _WORKERS * next(_PRIVATE)
+    return PRIVATE_DOMAINS[k % len(PRIVATE_DOMAINS)]

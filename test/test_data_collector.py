@@ -33,37 +33,48 @@ pytestmark = pytest.mark.ros
 
 
 @pytest.fixture
-def ctx():
+def ctx(private_domain):
+    """The test's context in the test's own domain: these tests kill nodes (conftest)."""
     context = Context()
-    rclpy.init(context=context)
+    rclpy.init(context=context, domain_id=private_domain)
     yield context
     rclpy.try_shutdown(context=context)
 
 
-def output_of(proc) -> tuple:
-    """The process's (stdout, stderr) for a failure message; killed first if still running,
-    so a failing assertion never waits for a process that does not end."""
+def stop(proc) -> None:
+    """SIGINT, then SIGKILL if it has not ended after 10 s."""
     if proc.poll() is None:
-        proc.kill()
+        proc.send_signal(signal.SIGINT)
+        try:
+            proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+
+
+def output_of(proc) -> tuple:
+    """The process's (stdout, stderr) for a failure message; stopped first if still running,
+    so a failing assertion never waits for a process that does not end."""
+    stop(proc)
     return proc.communicate(timeout=10)
 
 
 @pytest.fixture
-def spawn():
-    """Start a process; any still running at the end of the test is killed (never leaked)."""
+def spawn(private_domain):
+    """Start a process in the test's domain; any still running at the end is stopped."""
     procs = []
+    env = {**os.environ, "ROS_DOMAIN_ID": str(private_domain)}
 
     def start(args):
         proc = subprocess.Popen(
-            [sys.executable, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
-        )
+            [sys.executable, *args], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            env=env,
+        )  # fmt: skip
         procs.append(proc)
         return proc
 
     yield start
     for proc in procs:
-        if proc.poll() is None:
-            proc.kill()
+        stop(proc)
         proc.communicate(timeout=10)
 
 
