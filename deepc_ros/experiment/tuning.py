@@ -152,11 +152,15 @@ def optuna_objective(ev: Evaluator, t_ini_choices):
     return objective
 
 
-def best_trial(study):
-    """The best feasible (budget) completed trial, else the best completed; None if none."""
+def best_trial(trials):
+    """The best feasible (budget) completed trial, else the best completed; None if none.
+
+    `trials`: a list of trials (one read of a shared study, so that what is reported as best
+    and what is listed beside it are the same snapshot) or a study."""
     import optuna
 
-    done = [t for t in study.trials if t.state == optuna.trial.TrialState.COMPLETE]
+    trials = getattr(trials, "trials", trials)
+    done = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
     if not done:
         return None
     feasible = [t for t in done if t.constraints.get(BUDGET_CONSTRAINT, 1.0) <= 0] or done

@@ -250,8 +250,9 @@ def run_optuna(args) -> dict:
         bad = [p.exitcode for p in procs if p.exitcode != 0]
         if bad:
             raise RuntimeError(f"{len(bad)} optuna worker(s) failed (exit codes {bad})")
-    study = optuna.load_study(study_name=args.study, storage=rdb)
-    t = best_trial(study)
+    # one read of the study: other machines may add trials while this one reports
+    snapshot = optuna.load_study(study_name=args.study, storage=rdb).trials
+    t = best_trial(snapshot)
     if t is None:
         raise RuntimeError("no optuna trial completed")
     params = t.user_attrs["params"]
@@ -265,7 +266,7 @@ def run_optuna(args) -> dict:
            "trial": t.number, "trial_artifact": t.user_attrs.get("artifact")}  # fmt: skip
     write_best(out, rec)
     trials = [{"number": x.number, "value": x.value, "params": x.params,
-               "pid": x.user_attrs.get("pid")} for x in study.trials]  # fmt: skip
+               "pid": x.user_attrs.get("pid")} for x in snapshot]  # fmt: skip
     (out / "tune.json").write_text(json.dumps({"best": rec, "trials": trials}, indent=2,
                                               default=str) + "\n")  # fmt: skip
     return rec
