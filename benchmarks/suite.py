@@ -239,6 +239,8 @@ def main(argv=None) -> int:
         help="candidate Hankel window counts of the build (default: the chain's)",
     )
     p.add_argument("--hr-y", type=float, default=None, help="output Hankel ratio of the build")
+    p.add_argument("--collect-duration", type=float, default=None,
+                   help="seconds of excitation data (default: the scenario's)")  # fmt: skip
     p.add_argument(
         "--smooth-outputs",
         type=float,
@@ -265,6 +267,8 @@ def main(argv=None) -> int:
             sc = replace(sc, build={**sc.build, "auto_windows": wins})
         if args.hr_y:
             sc = replace(sc, build={**sc.build, "hr_y": args.hr_y})
+        if args.collect_duration:
+            sc = replace(sc, collect_duration=args.collect_duration)
         if args.smooth_outputs:
             sc = replace(sc, build={**sc.build, "smooth_outputs_hz": args.smooth_outputs})
         jobs.append({"index": i, "scenario": asdict(sc), "values": values,
