@@ -11,7 +11,7 @@ EXECUTABLES = {
     "m545_sim": "deepc_ros.nodes.m545_sim:main",
     "data_collector": "deepc_ros.nodes.data_collector:main",
     "excitation": "deepc_ros.nodes.excitation:main",
-    "deepc_controller": "deepc_ros.nodes.deepc_controller:main",
+    "deepc_controller": "deepc_ros.nodes.entry:deepc_controller",
     "build_hankel": "deepc_ros.tools.build_hankel:main",
     "deepc_tune": "deepc_ros.tools.tune:main",
     "deepc_demo": "deepc_ros.tools.demo:main",

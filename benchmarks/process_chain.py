@@ -22,12 +22,13 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
-#: The artifacts of the profiles (build_hankel on the sample bags).
+#: The artifacts of the profiles (build_hankel on the sample bags): the whole recording, as the
+#: README's deploy builds it (the profiles pick their columns at every rebuild).
 ARTIFACTS = {
     2: ["bags/m545_2dof"],
     4: ["bags/m545_4dof", "--inputs", "boom,dipper,telescope,shovel"],
 }
-BUILD = ["--auto-windows", "2", "--t-ini", "10", "--n", "20", "--ref-center", "5.5", "0.5",
+BUILD = ["--window", ":", "--t-ini", "10", "--n", "20", "--ref-center", "5.5", "0.5",
          "--ref-radius", "0.5", "--no-progress"]  # fmt: skip
 
 

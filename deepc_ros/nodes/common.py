@@ -175,19 +175,37 @@ class StopSignals:
 
     The handlers are installed explicitly, so a SIGINT that the process inherited as ignored
     (a shell's ``&``) stops the node too. Pass ``SignalHandlerOptions.NO`` to rclpy.init.
+    When the process blocked both signals at its start (nodes.entry: a solver's own SIGINT
+    handler cannot swallow them then), a thread takes them with sigwait instead.
     """
 
     def __init__(self):
         import signal
+        import threading
 
         self.received: int | None = None
-        for sig in (signal.SIGINT, signal.SIGTERM):
+        stop = (signal.SIGINT, signal.SIGTERM)
+        for sig in stop:
             signal.signal(sig, self._handle)
+        if set(stop) <= signal.pthread_sigmask(signal.SIG_BLOCK, []):
+            threading.Thread(target=self._wait, args=(stop,), name="stop-signals",
+                             daemon=True).start()  # fmt: skip
 
     def _handle(self, signum, frame):
         if self.received is not None:
             raise KeyboardInterrupt
         self.received = signum
+
+    def _wait(self, stop) -> None:
+        import _thread
+        import signal
+
+        while True:
+            signum = signal.sigwait(stop)
+            if self.received is None:
+                self.received = signum
+            else:  # the second one: KeyboardInterrupt in the main thread, as without sigwait
+                _thread.interrupt_main(signum)
 
     def __bool__(self) -> bool:
         return self.received is not None
