@@ -27,6 +27,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from process_chain import (  # noqa: E402
+    BENCH_DOMAINS,
     ROOT,
     Chain,
     Monitor,
@@ -46,7 +47,7 @@ def run_one(spec: str, condition: str, seconds: float, out: Path, k: int,
     overrides = [s for s in sets.split(",") if s]
     dof = 4 if "4dof" in profile else 2
     artifact = build_artifact(dof, out / f"hankel_{dof}dof.npz")
-    domain = 150 + (os.getpid() + k) % 40
+    domain = BENCH_DOMAINS[(os.getpid() + k) % len(BENCH_DOMAINS)]
     busy = busy_loop() if condition == "busy" else None
     args = [a for o in overrides for a in ("-p", o.replace("=", ":="))]
     run_dir = out / f"{k:02d}_{profile}_{condition}"

@@ -22,6 +22,10 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
 BIN = Path(sys.executable).parent
+#: ROS domains of the benchmarks' process chains: apart from the test suite's (test/conftest.py),
+#: so a benchmark and `make test` on one machine never see each other's topics.
+BENCH_DOMAINS = range(201, 233)
+
 #: The artifacts of the profiles (build_hankel on the sample bags): the whole recording, as the
 #: README's deploy builds it (the profiles pick their columns at every rebuild).
 ARTIFACTS = {

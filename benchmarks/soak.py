@@ -23,6 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from process_chain import (  # noqa: E402
+    BENCH_DOMAINS,
     ROOT,
     Chain,
     Monitor,
@@ -48,7 +49,7 @@ def main(argv=None) -> int:
     out.mkdir(parents=True, exist_ok=True)
     dof = 4 if "4dof" in args.profile else 2
     artifact = build_artifact(dof, out / f"hankel_{dof}dof.npz")
-    domain = 200 + os.getpid() % 30
+    domain = BENCH_DOMAINS[os.getpid() % len(BENCH_DOMAINS)]
     chain = Chain(out / "run", domain, ROOT / "config" / f"{args.profile}.yaml", artifact, dof)
     mon = Monitor(domain)
     samples = []  # (minutes, {name: (rss, cpu)})

@@ -30,7 +30,10 @@ os.environ.setdefault("OMP_NUM_THREADS", "1")
 _WORKER = int(os.environ.get("PYTEST_XDIST_WORKER", "gw0")[2:] or 0)
 _WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 _PRIVATE = itertools.count()
-PRIVATE_DOMAINS = range(101, 166)  # test_executables takes 166..232
+# Domains: 1..100 test processes, 101..140 private, 141..200 test_executables, 201..232 the
+# process benchmarks (benchmarks/process_chain.BENCH_DOMAINS), so a soak beside the suite
+# never crosses a test.
+PRIVATE_DOMAINS = range(101, 141)
 
 
 @pytest.fixture

@@ -60,8 +60,8 @@ FILES = {
 
 
 def domain(k: int) -> int:
-    """A ROS domain for group k, away from conftest's 1..100 and its private 101..165."""
-    return 166 + (os.getpid() * 7 + k) % 67
+    """A ROS domain for group k: 141..200 (conftest's allocation)."""
+    return 141 + (os.getpid() * 7 + k) % 60
 
 
 def ros2_run_env(domain_id: int) -> dict:
