@@ -55,3 +55,38 @@ def test_stop_signal_during_osqp_solves_is_not_lost(sig):
             proc.kill()
             proc.communicate()
     assert out.startswith(f"stopped by {int(sig)}"), (out, err)
+
+
+CLI_CHILD = r"""
+import time, numpy as np, osqp, scipy.sparse as sp
+from deepc_ros.core.solvers.osqp_backend import osqp_solve
+rng = np.random.default_rng(0)
+n = 300
+M = rng.standard_normal((n, n))
+P, A = sp.csc_matrix(M @ M.T + np.eye(n)), sp.eye(n, format="csc")
+solver = osqp.OSQP()
+solver.setup(P, rng.standard_normal(n), A, -np.ones(n), np.ones(n), verbose=False,
+             eps_abs=1e-12, eps_rel=1e-12, max_iter=100000, polishing=False)
+print("ready", flush=True)
+end = time.monotonic() + 30
+while time.monotonic() < end:
+    osqp_solve(solver)
+print("not interrupted", flush=True)
+"""
+
+
+def test_ctrl_c_during_an_osqp_solve_interrupts_a_cli():
+    """deepc_demo / deepc_tune / the suite: Python's default SIGINT handling
+    (KeyboardInterrupt), which OSQP's own handler would otherwise take for itself."""
+    proc = subprocess.Popen([sys.executable, "-c", CLI_CHILD], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)  # fmt: skip
+    try:
+        assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
+        time.sleep(1.0)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=20)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert "KeyboardInterrupt" in err and "not interrupted" not in out, (out, err[-500:])

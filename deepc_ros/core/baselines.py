@@ -33,6 +33,7 @@ import scipy.sparse as sp
 from deepc_ros.core.hankel import HankelData
 from deepc_ros.core.kinematics import inverse_kinematics_2dof
 from deepc_ros.core.mpc import prediction_matrices
+from deepc_ros.core.solvers.osqp_backend import osqp_solve
 
 #: OSQP iterations per ARX-MPC solve: a deterministic work budget (the closed loop without a
 #: wall-clock deadline stays reproducible and fast).
@@ -243,7 +244,7 @@ class ARXMPC:
         lo, hi = self._bounds(u_ini[-1], h)
         t0 = time.perf_counter()
         self._solver.update(q=q, l=lo, u=hi)
-        res = self._solver.solve(raise_error=False)
+        res = osqp_solve(self._solver)
         dt = time.perf_counter() - t0
         status = {1: "solved", 2: "solved_inaccurate"}.get(res.info.status_val, "failed")
         if "time limit" in str(res.info.status).lower():

@@ -16,6 +16,8 @@ import numpy as np
 import osqp
 import scipy.sparse as sp
 
+from deepc_ros.core.solvers.osqp_backend import osqp_solve
+
 
 def prediction_matrices(A, B, C, D, n: int):
     """(O, G) with stacked outputs y = O x0 + G u for horizon n (Toeplitz T_N of section 4.1)."""
@@ -72,7 +74,7 @@ class LinearMPC:
         q = 2.0 * self.G.T @ self.Qb @ e0
         t0 = time.perf_counter()
         self._solver.update(q=q)
-        res = self._solver.solve(raise_error=False)
+        res = osqp_solve(self._solver)
         self.solve_time = time.perf_counter() - t0
         if res.info.status_val not in (1, 2):
             raise RuntimeError(f"MPC QP not solved: {res.info.status}")

@@ -15,6 +15,7 @@ max_iter counts ADMM iterations of a call (both stages together).
 from __future__ import annotations
 
 import math
+import signal
 import time
 
 import numpy as np
@@ -32,6 +33,19 @@ DEADLINE_RESERVE = 0.002
 RHO_UPDATE_SHARE = 0.2
 #: ADMM iterations of a call when DeePCConfig.max_iter is 0.
 DEFAULT_MAX_ITER = 200000
+
+
+def osqp_solve(solver):
+    """``solver.solve()`` that hands a SIGINT OSQP kept back to the process.
+
+    OSQP replaces the SIGINT handler for the length of a solve and ends it with OSQP_SIGINT
+    instead of letting Python see the signal; raising it again gives the process's own handler
+    (KeyboardInterrupt in a CLI, StopSignals in a node) the stop request."""
+    res = solver.solve(raise_error=False)
+    if res.info.status_val == osqp.SolverStatus.OSQP_SIGINT:
+        signal.raise_signal(signal.SIGINT)
+    return res
+
 
 _OSQP_STATUS = {
     osqp.SolverStatus.OSQP_SOLVED: "solved",
@@ -265,7 +279,7 @@ class OSQPBackend(Backend):
 
     def _run(self) -> dict:
         """One OSQP solve from its current iterate, copied out (the next solve reuses it)."""
-        res = self._solver.solve(raise_error=False)
+        res = osqp_solve(self._solver)
         return {
             "status": _OSQP_STATUS.get(res.info.status_val, "failed"),
             "x": np.array(res.x, dtype=float),
