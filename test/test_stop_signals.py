@@ -15,14 +15,9 @@ import time
 
 import pytest
 
-CHILD = r"""
-import signal, sys, time
-from deepc_ros.nodes import entry
-if sys.argv[1] == "blocked":
-    signal.pthread_sigmask(signal.SIG_BLOCK, entry.STOP_SIGNALS)  # as nodes.entry, before numpy
-import numpy as np, osqp, scipy.sparse as sp
-from deepc_ros.nodes.common import StopSignals
-stop = StopSignals()
+#: An OSQP problem that takes ~10 ms per solve, then "ready": the children solve it back to back.
+SOLVER = r"""
+import time, numpy as np, osqp, scipy.sparse as sp
 rng = np.random.default_rng(0)
 n = 300
 M = rng.standard_normal((n, n))
@@ -32,12 +27,26 @@ solver.setup(P, rng.standard_normal(n), A, -np.ones(n), np.ones(n), verbose=Fals
              eps_abs=1e-12, eps_rel=1e-12, max_iter=100000, polishing=False)
 print("ready", flush=True)
 end = time.monotonic() + 30
-solves = 0
+"""
+
+CHILD = (
+    r"""
+import signal, sys, time
+from deepc_ros.nodes import entry
+if sys.argv[1] == "blocked":
+    signal.pthread_sigmask(signal.SIG_BLOCK, entry.STOP_SIGNALS)  # as nodes.entry, before numpy
+import numpy as np, osqp, scipy.sparse as sp
+from deepc_ros.nodes.common import StopSignals
+stop = StopSignals()
+"""
+    + SOLVER
+    + r"""solves = 0
 while not stop and time.monotonic() < end:
     solver.solve(raise_error=False)
     solves += 1
 print(f"stopped by {stop.received} after {solves} solves" if stop else "not stopped", flush=True)
 """
+)
 
 
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
@@ -57,22 +66,17 @@ def test_stop_signal_during_osqp_solves_is_not_lost(sig):
     assert out.startswith(f"stopped by {int(sig)}"), (out, err)
 
 
-CLI_CHILD = r"""
+CLI_CHILD = (
+    r"""
 import time, numpy as np, osqp, scipy.sparse as sp
 from deepc_ros.core.solvers.osqp_backend import osqp_solve
-rng = np.random.default_rng(0)
-n = 300
-M = rng.standard_normal((n, n))
-P, A = sp.csc_matrix(M @ M.T + np.eye(n)), sp.eye(n, format="csc")
-solver = osqp.OSQP()
-solver.setup(P, rng.standard_normal(n), A, -np.ones(n), np.ones(n), verbose=False,
-             eps_abs=1e-12, eps_rel=1e-12, max_iter=100000, polishing=False)
-print("ready", flush=True)
-end = time.monotonic() + 30
-while time.monotonic() < end:
+"""
+    + SOLVER
+    + r"""while time.monotonic() < end:
     osqp_solve(solver)
 print("not interrupted", flush=True)
 """
+)
 
 
 def test_ctrl_c_during_an_osqp_solve_interrupts_a_cli():
