@@ -222,6 +222,23 @@ def _worker(config: dict, n_trials: int) -> None:
     study.optimize(optuna_objective(ev, args.t_ini), n_trials=n_trials)
 
 
+def _stable_trials(optuna, study: str, storage, attempts: int = 5) -> list:
+    """The study's trials, read afresh until two reads 0.5 s apart agree (at most `attempts`)."""
+    import time
+
+    def key(trials):
+        return [(t.number, t.state, t.values, sorted(t.system_attrs.items())) for t in trials]
+
+    last = optuna.load_study(study_name=study, storage=storage).trials
+    for _ in range(attempts):
+        time.sleep(0.5)
+        now = optuna.load_study(study_name=study, storage=storage).trials
+        if key(now) == key(last):
+            return now
+        last = now
+    return last
+
+
 def run_optuna(args) -> dict:
     """K workers on one study; returns the best feasible trial as a record."""
     import multiprocessing as mp
@@ -250,8 +267,10 @@ def run_optuna(args) -> dict:
         bad = [p.exitcode for p in procs if p.exitcode != 0]
         if bad:
             raise RuntimeError(f"{len(bad)} optuna worker(s) failed (exit codes {bad})")
-    # one read of the study: other machines may add trials while this one reports
-    snapshot = optuna.load_study(study_name=args.study, storage=rdb).trials
+    # one snapshot of the study (other machines may add trials while this one reports), read
+    # until two reads agree: a shared study's last trial can be seen finished before all of
+    # its attributes are (a loaded CI run reported a best that the study did not confirm)
+    snapshot = _stable_trials(optuna, args.study, rdb)
     t = best_trial(snapshot)
     if t is None:
         raise RuntimeError("no optuna trial completed")
