@@ -49,20 +49,25 @@ print(f"stopped by {stop.received} after {solves} solves" if stop else "not stop
 )
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_stop_signal_during_osqp_solves_is_not_lost(sig):
-    env = {**os.environ, "OPENBLAS_NUM_THREADS": "2"}  # BLAS threads exist, as under ros2 run
-    proc = subprocess.Popen([sys.executable, "-c", CHILD, "blocked"], stdout=subprocess.PIPE,
+def signal_while_solving(args, sig, env=None) -> tuple[str, str]:
+    """Start `python -c *args`, send `sig` a second after it is ready; its (stdout, stderr)."""
+    proc = subprocess.Popen([sys.executable, "-c", *args], stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True, env=env)  # fmt: skip
     try:
         assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
         time.sleep(1.0)  # a few dozen solves in
         proc.send_signal(sig)
-        out, err = proc.communicate(timeout=20)
+        return proc.communicate(timeout=20)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.communicate()
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_stop_signal_during_osqp_solves_is_not_lost(sig):
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "2"}  # BLAS threads exist, as under ros2 run
+    out, err = signal_while_solving([CHILD, "blocked"], sig, env)
     assert out.startswith(f"stopped by {int(sig)}"), (out, err)
 
 
@@ -82,15 +87,5 @@ print("not interrupted", flush=True)
 def test_ctrl_c_during_an_osqp_solve_interrupts_a_cli():
     """deepc_demo / deepc_tune / the suite: Python's default SIGINT handling
     (KeyboardInterrupt), which OSQP's own handler would otherwise take for itself."""
-    proc = subprocess.Popen([sys.executable, "-c", CLI_CHILD], stdout=subprocess.PIPE,
-                            stderr=subprocess.PIPE, text=True)  # fmt: skip
-    try:
-        assert proc.stdout.readline().strip() == "ready", proc.stderr.read()
-        time.sleep(1.0)
-        proc.send_signal(signal.SIGINT)
-        out, err = proc.communicate(timeout=20)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.communicate()
+    out, err = signal_while_solving([CLI_CHILD], signal.SIGINT)
     assert "KeyboardInterrupt" in err and "not interrupted" not in out, (out, err[-500:])

@@ -183,8 +183,9 @@ class StopSignals:
         import signal
         import threading
 
+        from deepc_ros.nodes.entry import STOP_SIGNALS as stop
+
         self.received: int | None = None
-        stop = (signal.SIGINT, signal.SIGTERM)
         for sig in stop:
             signal.signal(sig, self._handle)
         if set(stop) <= signal.pthread_sigmask(signal.SIG_BLOCK, []):
