@@ -11,10 +11,10 @@ EXECUTABLES = {
     "m545_sim": "deepc_ros.nodes.m545_sim:main",
     "data_collector": "deepc_ros.nodes.data_collector:main",
     "excitation": "deepc_ros.nodes.excitation:main",
-    "deepc_controller": "deepc_ros.nodes.entry:deepc_controller",
-    "build_hankel": "deepc_ros.tools.build_hankel:main",
-    "deepc_tune": "deepc_ros.tools.tune:main",
-    "deepc_demo": "deepc_ros.tools.demo:main",
+    "deepc_controller": "deepc_ros.entry:deepc_controller",
+    "build_hankel": "deepc_ros.entry:build_hankel",
+    "deepc_tune": "deepc_ros.entry:deepc_tune",
+    "deepc_demo": "deepc_ros.entry:deepc_demo",
 }
 
 setup(

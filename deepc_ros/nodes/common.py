@@ -175,7 +175,7 @@ class StopSignals:
 
     The handlers are installed explicitly, so a SIGINT that the process inherited as ignored
     (a shell's ``&``) stops the node too. Pass ``SignalHandlerOptions.NO`` to rclpy.init.
-    When the process blocked both signals at its start (nodes.entry: a solver's own SIGINT
+    When the process blocked both signals at its start (deepc_ros.entry: a solver's own SIGINT
     handler cannot swallow them then), a thread takes them with sigwait instead.
     """
 
@@ -183,7 +183,7 @@ class StopSignals:
         import signal
         import threading
 
-        from deepc_ros.nodes.entry import STOP_SIGNALS as stop
+        from deepc_ros.entry import STOP_SIGNALS as stop
 
         self.received: int | None = None
         for sig in stop:

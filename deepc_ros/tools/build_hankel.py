@@ -45,6 +45,7 @@ from deepc_ros.core.resample import (
     Window,
     parse_window,
 )
+from deepc_ros.tools.cli import OneLineParser
 
 #: Default period of a circle reference given by centre and radius [s].
 DEFAULT_REF_PERIOD = 10.0
@@ -85,25 +86,9 @@ def _window(text: str) -> Window:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-class _Formatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows a default only where there is one."""
-
-    def _get_help_string(self, action):
-        if action.default in (None, False) or action.default is argparse.SUPPRESS:
-            return action.help
-        return super()._get_help_string(action)
-
-
-class _OneLineParser(argparse.ArgumentParser):
-    """argparse whose usage errors are one line on stderr (exit 2)."""
-
-    def error(self, message):
-        self.exit(2, f"{self.prog}: error: {message}\n")
-
-
 def make_parser() -> argparse.ArgumentParser:
     """The command-line interface (docs/design.md section 8)."""
-    p = _OneLineParser(
+    p = OneLineParser(
         prog="build_hankel",
         description=(
             "Build a DeePC Hankel artifact (.npz) from rosbag2 bags: select windows, resample "
@@ -114,7 +99,6 @@ def make_parser() -> argparse.ArgumentParser:
             "Example: build_hankel bags/collect --window 5:35 --out hankel.npz "
             "--ref-center 4.0 -1.0 --ref-radius 0.5 --report report/"
         ),
-        formatter_class=_Formatter,
     )
     p.add_argument("bags", nargs="+", metavar="BAG", help="rosbag2 bag directories (or files)")
     p.add_argument("--out", required=True, metavar="FILE.npz", help="artifact to write")

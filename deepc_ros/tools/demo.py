@@ -30,6 +30,7 @@ from deepc_ros.experiment.chain import run_scenario
 from deepc_ros.experiment.plots import summary_table, write_plots
 from deepc_ros.experiment.scenario import Scenario, ScenarioError, validate
 from deepc_ros.profiles import PROFILES, ProfileError, controller_values, parse_assignments
+from deepc_ros.tools.cli import OneLineParser
 
 PROG = "deepc_demo"
 #: Profile per (DOF, problem): the named profiles of config/ (deepc_ros.profiles).
@@ -41,18 +42,11 @@ PROFILE_FOR = {
 }
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):  # one line, exit 2
-        print(f"{PROG}: {message}", file=sys.stderr)
-        sys.exit(2)
-
-
 def make_parser() -> argparse.ArgumentParser:
     """The command line of docs/design.md section 8 plus the profile and comparison options."""
-    p = _Parser(
+    p = OneLineParser(
         prog=PROG,
         description=__doc__.split("\n")[0].split(": ", 1)[1],
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
         epilog="Profiles: " + "; ".join(f"{k}: {v}" for k, v in PROFILES.items()),
     )
     p.add_argument("--dof", type=int, choices=(2, 4), default=2)
@@ -102,6 +96,10 @@ def make_parser() -> argparse.ArgumentParser:
     return p  # fmt: skip
 
 
+#: Marks an output directory as deepc_demo's from its first moment (see --out).
+MARK = ".deepc_demo"
+
+
 def _progress_factory():
     """progress(label, total) -> callback(t) driving one tqdm bar per stage."""
     from tqdm import tqdm
@@ -149,10 +147,12 @@ def main(argv=None) -> int:
     try:
         sc, values, profile = scenario_and_values(args)
         if out.exists():
-            if not (out / "metrics.json").exists() and any(out.iterdir()):
+            ours = (out / "metrics.json").exists() or (out / MARK).exists()
+            if not ours and any(out.iterdir()):
                 raise ScenarioError(f"--out {out} exists and is not a deepc_demo output")
             shutil.rmtree(out)
         out.mkdir(parents=True)
+        (out / MARK).touch()  # an interrupted run's directory is still ours to replace
         progress = _progress_factory()
         data, runs = run_scenario(sc, values, out, progress=progress, compare=args.compare)
     except (ScenarioError, ProfileError, OSError, ValueError) as exc:

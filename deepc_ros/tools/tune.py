@@ -29,14 +29,10 @@ import os
 import sys
 from pathlib import Path
 
+from deepc_ros.tools.cli import OneLineParser
+
 PROG = "deepc_tune"
 BUDGET = 0.05  # s, one control period
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message):
-        print(f"{PROG}: {message}", file=sys.stderr)
-        sys.exit(2)
 
 
 def _floats(text: str) -> list[float]:
@@ -50,10 +46,10 @@ def _floats(text: str) -> list[float]:
 
 
 def make_parser() -> argparse.ArgumentParser:
-    p = _Parser(prog=PROG, description=__doc__.split("\n")[0].split(": ", 1)[1])
-    sub = p.add_subparsers(dest="mode", required=True, parser_class=_Parser)
+    p = OneLineParser(prog=PROG, description=__doc__.split("\n")[0].split(": ", 1)[1])
+    sub = p.add_subparsers(dest="mode", required=True, parser_class=OneLineParser)
     for name in ("procedure", "optuna"):
-        s = sub.add_parser(name, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        s = sub.add_parser(name)
         s.add_argument("--dof", type=int, choices=(2, 4), default=2)
         s.add_argument("--center", nargs=2, type=float, metavar=("X", "Z"), default=[5.5, 0.5])
         s.add_argument("--radius", type=float, default=0.5)
@@ -210,7 +206,8 @@ def open_storage(url: str, attempts: int = 6):
 
 
 def _worker(config: dict, n_trials: int) -> None:
-    """One worker process: trials of the shared study on the common storage."""
+    """Trials of the shared study on the common storage. Ctrl-C ends the running trial as
+    pruned (the study stays clean for the other machines) and raises KeyboardInterrupt."""
     import optuna
 
     from deepc_ros.experiment.tuning import optuna_objective
@@ -219,7 +216,31 @@ def _worker(config: dict, n_trials: int) -> None:
     args = argparse.Namespace(**config)
     ev, _ = _prepare(args)
     study = optuna.load_study(study_name=args.study, storage=open_storage(args.storage))
-    study.optimize(optuna_objective(ev, args.t_ini), n_trials=n_trials)
+    objective, interrupted = optuna_objective(ev, args.t_ini), []
+
+    def stoppable(trial):
+        try:
+            return objective(trial)
+        except KeyboardInterrupt:
+            interrupted.append(trial.number)
+            trial.study.stop()
+            raise optuna.TrialPruned("interrupted") from None
+
+    study.optimize(stoppable, n_trials=n_trials)
+    if interrupted:
+        raise KeyboardInterrupt
+
+
+def _worker_process(config: dict, n_trials: int) -> None:
+    """A spawned worker: it inherits deepc_tune's blocked SIGINT (deepc_ros.entry); Ctrl-C
+    reaches the whole process group, and deepc_tune says "interrupted" once."""
+    from deepc_ros.entry import INTERRUPTED, forward_sigint
+
+    forward_sigint()
+    try:
+        _worker(config, n_trials)
+    except KeyboardInterrupt:
+        sys.exit(INTERRUPTED)
 
 
 def _stable_trials(optuna, study: str, storage, attempts: int = 5) -> list:
@@ -258,7 +279,7 @@ def run_optuna(args) -> dict:
         _worker(config, args.trials)
     else:
         ctx = mp.get_context("spawn")
-        procs = [ctx.Process(target=_worker, args=(config, args.trials))
+        procs = [ctx.Process(target=_worker_process, args=(config, args.trials))
                  for _ in range(args.workers)]  # fmt: skip
         for p in procs:
             p.start()

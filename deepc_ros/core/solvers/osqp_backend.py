@@ -40,7 +40,8 @@ def osqp_solve(solver):
 
     OSQP replaces the SIGINT handler for the length of a solve and ends it with OSQP_SIGINT
     instead of letting Python see the signal; raising it again gives the process's own handler
-    (KeyboardInterrupt in a CLI, StopSignals in a node) the stop request."""
+    the stop request. One that arrives after OSQP's last check is still lost: the executables
+    block SIGINT from their start instead (deepc_ros.entry); this is for library callers."""
     res = solver.solve(raise_error=False)
     if res.info.status_val == osqp.SolverStatus.OSQP_SIGINT:
         signal.raise_signal(signal.SIGINT)
