@@ -96,7 +96,8 @@ def test_two_deepc_tune_processes_share_one_postgresql_study(tmp_path, postgres)
         seen = {t["number"] for t in doc["trials"] if t["value"] is not None}
         mine = best_trial(_Seen(study, seen))
         # best.yaml is the best trial this process saw, with this machine's artifact
-        assert doc["best"]["trial"] == mine.number
+        views = (doc["trials"], [(t.number, t.value, t.constraints) for t in study.trials])
+        assert doc["best"]["trial"] == mine.number, views
         back = read_profile(out / "best.yaml")
         for key in ("t_ini", "n", "lambda_g", "lambda_y", "lambda_u", "lambda_a"):
             assert back[key] == mine.user_attrs["params"][key], key
@@ -104,7 +105,8 @@ def test_two_deepc_tune_processes_share_one_postgresql_study(tmp_path, postgres)
         assert hankel.exists() and hankel.parent == out.resolve(), hankel
         if seen == {t.number for t in done}:  # finished last: the whole study
             saw_all += 1
-            assert mine.number == best.number and doc["best"]["metrics"]["c_prec"] == best.value
+            assert mine.number == best.number, views
+            assert doc["best"]["metrics"]["c_prec"] == best.value, views
     assert saw_all >= 1, "no process read both trials back"
 
 

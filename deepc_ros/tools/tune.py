@@ -266,7 +266,7 @@ def run_optuna(args) -> dict:
 
     import optuna
 
-    from deepc_ros.experiment.tuning import best_trial
+    from deepc_ros.experiment.tuning import BUDGET_CONSTRAINT, best_trial
 
     ev, out = _prepare(args)  # collects once, before the workers start
     storage = args.storage or f"sqlite:///{(out / 'optuna.db').resolve()}"
@@ -306,7 +306,9 @@ def run_optuna(args) -> dict:
            "trial": t.number, "trial_artifact": t.user_attrs.get("artifact")}  # fmt: skip
     write_best(out, rec)
     trials = [{"number": x.number, "value": x.value, "params": x.params,
-               "pid": x.user_attrs.get("pid")} for x in snapshot]  # fmt: skip
+               "pid": x.user_attrs.get("pid"),
+               "budget_margin_s": x.constraints.get(BUDGET_CONSTRAINT)}  # <= 0: within budget
+              for x in snapshot]  # fmt: skip
     (out / "tune.json").write_text(json.dumps({"best": rec, "trials": trials}, indent=2,
                                               default=str) + "\n")  # fmt: skip
     return rec
