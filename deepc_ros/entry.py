@@ -15,24 +15,32 @@ it with sigwait instead:
 Only the standard library is imported at module level, so that nothing can start a thread first.
 """
 
+import contextlib
 import importlib
 import signal
 import sys
+import threading
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 
 #: The exit code of a tool stopped by SIGINT (128 + 2, as a shell reports it).
 INTERRUPTED = 128 + signal.SIGINT
 
+#: While set (deferred_sigint), a forwarded SIGINT sets this event instead of interrupting.
+_deferred: threading.Event | None = None
+
 
 def forward_sigint() -> bool:
     """If SIGINT is blocked in this thread (a tool's entry point, or a worker process that
     inherited the mask), start the thread that turns each one into KeyboardInterrupt in the
-    main thread; it arrives when the running solve returns. Idempotent; False if not blocked."""
-    import threading
+    main thread; it arrives when the running solve returns. Idempotent; False if not blocked.
 
+    Call it from the main thread: an inherited "ignore" (a script's `tool &`, CI runners) is
+    replaced by Python's KeyboardInterrupt handler, as the nodes stop on SIGINT then too."""
     if signal.SIGINT not in signal.pthread_sigmask(signal.SIG_BLOCK, []):
         return False
+    if signal.getsignal(signal.SIGINT) in (signal.SIG_IGN, signal.SIG_DFL, None):
+        signal.signal(signal.SIGINT, signal.default_int_handler)
     if not any(t.name == "sigint-forward" for t in threading.enumerate()):
         threading.Thread(target=_forward, name="sigint-forward", daemon=True).start()
     return True
@@ -42,7 +50,33 @@ def _forward() -> None:
     import _thread
 
     while True:
-        _thread.interrupt_main(signal.sigwait({signal.SIGINT}))
+        signum = signal.sigwait({signal.SIGINT})
+        event = _deferred
+        if event is not None:
+            event.set()
+        else:
+            _thread.interrupt_main(signum)
+
+
+@contextlib.contextmanager
+def deferred_sigint():
+    """Within: SIGINT sets the yielded threading.Event instead of raising KeyboardInterrupt,
+    for code that must stop where it chooses (Optuna's bookkeeping breaks when a
+    KeyboardInterrupt lands inside it). Main thread only."""
+    global _deferred
+    event = threading.Event()
+    if forward_sigint():
+        previous, _deferred = _deferred, event
+        try:
+            yield event
+        finally:
+            _deferred = previous
+    else:  # SIGINT not blocked (a library caller): a Python handler that only records it
+        previous = signal.signal(signal.SIGINT, lambda signum, frame: event.set())
+        try:
+            yield event
+        finally:
+            signal.signal(signal.SIGINT, previous)
 
 
 def _run_blocked(module: str) -> int:

@@ -77,12 +77,20 @@ sys.exit(entry._run_tool("solving_tool", "solving_tool"))
 )
 
 
-def signal_when_ready(cmd, sig, env=None, ready="ready", delay=1.0) -> subprocess.Popen:
-    """Start `cmd`, send `sig` `delay` s after it printed the line `ready` (None: after its
-    start); the finished process (stdout, stderr and returncode set)."""
-    env = {**os.environ, "OPENBLAS_NUM_THREADS": "2", **(env or {})}  # BLAS threads exist
+def _sigint(disposition):
+    """preexec_fn: the child starts with SIGINT `disposition` (inherited ones vary: a script's
+    `cmd &` and some CI runners pass it ignored)."""
+    return lambda: signal.signal(signal.SIGINT, disposition)
+
+
+def signal_when_ready(
+    cmd, sig, ready="ready", delay=1.0, inherited=signal.SIG_DFL
+) -> subprocess.Popen:
+    """Start `cmd` with SIGINT `inherited`, send `sig` `delay` s after it printed the line
+    `ready` (None: after its start); the finished process (stdout, stderr, returncode set)."""
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "2"}  # BLAS threads exist, as under ros2 run
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=env)  # fmt: skip
+                            env=env, preexec_fn=_sigint(inherited))  # fmt: skip
     try:
         while ready and (line := proc.stdout.readline()) and ready not in line:
             pass
@@ -97,14 +105,21 @@ def signal_when_ready(cmd, sig, env=None, ready="ready", delay=1.0) -> subproces
             proc.communicate()
 
 
+INHERITED = pytest.mark.parametrize("inherited", [signal.SIG_DFL, signal.SIG_IGN],
+                                    ids=["sigint-default", "sigint-ignored"])  # fmt: skip
+
+
+@INHERITED
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_stop_signal_during_osqp_solves_is_not_lost(sig):
-    proc = signal_when_ready([sys.executable, "-c", NODE_CHILD], sig)
+def test_stop_signal_during_osqp_solves_is_not_lost(sig, inherited):
+    proc = signal_when_ready([sys.executable, "-c", NODE_CHILD], sig, inherited=inherited)
     assert proc.out.startswith(f"stopped by {int(sig)}"), (proc.out, proc.err)
 
 
-def test_ctrl_c_during_osqp_solves_interrupts_a_tool():
-    proc = signal_when_ready([sys.executable, "-c", TOOL_CHILD], signal.SIGINT)
+@INHERITED
+def test_ctrl_c_during_osqp_solves_interrupts_a_tool(inherited):
+    cmd = [sys.executable, "-c", TOOL_CHILD]
+    proc = signal_when_ready(cmd, signal.SIGINT, inherited=inherited)
     assert proc.returncode == entry.INTERRUPTED, (proc.out, proc.err[-500:])
     assert proc.err == "solving_tool: interrupted\n" and "not interrupted" not in proc.out
 
@@ -131,13 +146,18 @@ def test_ctrl_c_stops_deepc_tune_and_its_workers_with_one_line(tmp_path):
     out = tmp_path / "o"
     cmd = [os.path.join(BIN, "deepc_tune"), "optuna", "--bag", str(BAG_2DOF), "--duration", "5",
            "--out", str(out), "--workers", "2", "--trials", "1000", "--t-ini", "10"]  # fmt: skip
-    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1"}
+    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONFAULTHANDLER": "1"}
     proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
-                            env=env, start_new_session=True)  # fmt: skip
+                            env=env, start_new_session=True,
+                            preexec_fn=_sigint(signal.SIG_IGN))  # fmt: skip
     try:
         time.sleep(8.0)  # the workers are in their trials
         os.killpg(proc.pid, signal.SIGINT)  # what a terminal's Ctrl-C does
         _, err = proc.communicate(timeout=60)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGABRT)  # every process's stacks (faulthandler)
+        _, err = proc.communicate(timeout=30)
+        pytest.fail(f"deepc_tune did not stop within 60 s of Ctrl-C:\n{err[-6000:]}")
     finally:
         if proc.poll() is None:
             os.killpg(proc.pid, signal.SIGKILL)
@@ -152,5 +172,9 @@ def test_ctrl_c_stops_deepc_tune_and_its_workers_with_one_line(tmp_path):
 def test_osqp_solve_hands_a_kept_sigint_to_the_process():
     """Library callers without the entry points: a SIGINT OSQP kept becomes theirs again."""
     kept = SimpleNamespace(info=SimpleNamespace(status_val=osqp.SolverStatus.OSQP_SIGINT))
-    with pytest.raises(KeyboardInterrupt):
-        osqp_solve(SimpleNamespace(solve=lambda raise_error: kept))
+    before = signal.signal(signal.SIGINT, signal.default_int_handler)  # may be inherited ignored
+    try:
+        with pytest.raises(KeyboardInterrupt):
+            osqp_solve(SimpleNamespace(solve=lambda raise_error: kept))
+    finally:
+        signal.signal(signal.SIGINT, before)

@@ -41,14 +41,26 @@ def c_prec_of(rec) -> float:
     return v if isinstance(v, float) and math.isfinite(v) else math.inf
 
 
+class Interrupted(Exception):
+    """A run stopped because Evaluator.stop said so (Ctrl-C in deepc_tune)."""
+
+
 class Evaluator:
-    """Closed-loop runs of candidate parameters on one recording; artifacts cached."""
+    """Closed-loop runs of candidate parameters on one recording; artifacts cached.
+
+    `stop`: None or a callable checked every simulated second of a run; True raises
+    Interrupted (a stop request is honoured within a second of simulation)."""
 
     def __init__(self, sc: Scenario, bags, values: dict, out: Path, budget: float, log=None):
         self.sc, self.bags, self.values = sc, bags, dict(values)
         self.out, self.budget, self.log = Path(out), float(budget), log
         self.records: list[dict] = []
         self._artifacts: dict = {}
+        self.stop = None
+
+    def _check_stop(self, t: float) -> None:
+        if self.stop is not None and self.stop():
+            raise Interrupted(f"stopped at t = {t:.0f} s")
 
     def artifact(self, t_ini: int, n: int, hr_y: float):
         key = (int(t_ini), int(n), float(hr_y))
@@ -67,7 +79,8 @@ class Evaluator:
         rec["params"].update(t_ini=t_ini, n=n)
         try:
             data, path = self.artifact(t_ini, n, hr_y)
-            res = closed_loop.run(self.sc, data, {**values, "t_ini": 0, "n": 0})
+            res = closed_loop.run(self.sc, data, {**values, "t_ini": 0, "n": 0},
+                                  progress=self._check_stop)  # fmt: skip
             rec["metrics"] = res.metrics
             rec["artifact"] = str(path)
         except ScenarioError as exc:

@@ -207,27 +207,32 @@ def open_storage(url: str, attempts: int = 6):
 
 def _worker(config: dict, n_trials: int) -> None:
     """Trials of the shared study on the common storage. Ctrl-C ends the running trial as
-    pruned (the study stays clean for the other machines) and raises KeyboardInterrupt."""
+    pruned at its next simulated second (the study stays clean for the other machines),
+    then raises KeyboardInterrupt."""
     import optuna
 
-    from deepc_ros.experiment.tuning import optuna_objective
+    from deepc_ros.entry import deferred_sigint
+    from deepc_ros.experiment.tuning import Interrupted, optuna_objective
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
     args = argparse.Namespace(**config)
     ev, _ = _prepare(args)
     study = optuna.load_study(study_name=args.study, storage=open_storage(args.storage))
-    objective, interrupted = optuna_objective(ev, args.t_ini), []
+    objective = optuna_objective(ev, args.t_ini)
+    with deferred_sigint() as stop:
+        ev.stop = stop.is_set
 
-    def stoppable(trial):
-        try:
-            return objective(trial)
-        except KeyboardInterrupt:
-            interrupted.append(trial.number)
+        def stoppable(trial):
+            if not stop.is_set():
+                try:
+                    return objective(trial)
+                except Interrupted:
+                    pass
             trial.study.stop()
-            raise optuna.TrialPruned("interrupted") from None
+            raise optuna.TrialPruned("interrupted")
 
-    study.optimize(stoppable, n_trials=n_trials)
-    if interrupted:
+        study.optimize(stoppable, n_trials=n_trials)
+    if stop.is_set():
         raise KeyboardInterrupt
 
 
