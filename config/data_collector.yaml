@@ -17,7 +17,8 @@
       - "reference_point"
       - "/diagnostics"
     compress: true            # zstd chunk compression (mcap only)
-    split_duration: 0.0       # bag seconds per part OUT/OUT_0000, ...; 0 = one bag
+    split_duration: 0.0       # bag seconds per part OUT/OUT_0000, ...; 0 = one bag (its
+                              # index grows 1.8 MB/h in memory until closed; split long runs)
     flush_period: 0.5         # s between flushes: the most a kill -9 loses
     fsync: true               # fsync at every flush (also survives a power cut)
     append_suffix: false      # true: an existing output becomes output_1, output_2, ...
