@@ -253,9 +253,9 @@ def main(argv=None) -> int:
     p.add_argument("--out", default=None, help="directory for suite.json/.md/.png")
     args = p.parse_args(argv)
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
-    from deepc_ros.profiles import controller_values, parse_assignments
+    from deepc_ros.profiles import controller_values, parse_assignments, profile_for
 
-    profile = args.profile or ("m545_4dof" if args.dof == 4 else "m545_2dof")
+    profile = args.profile or profile_for(args.dof, noise=args.noise)
     overrides = parse_assignments(args.param)
     jobs = []
     for i in range(args.first, args.first + args.count):

@@ -32,6 +32,25 @@ PROFILES = {
 }
 
 
+#: The profile for (DOF, problem, noisy measurements) when none is named: the one place the
+#: tools (deepc_demo, deepc_tune) and the scenario suite choose it. 4-DOF has one profile.
+PROFILE_FOR = {
+    (2, "quadratic", False): "m545_2dof",
+    (2, "quadratic", True): "m545_2dof_noisy",
+    (2, "thesis", False): "m545_2dof_thesis",
+    (2, "thesis", True): "m545_2dof_thesis",
+    (4, "quadratic", False): "m545_4dof",
+    (4, "quadratic", True): "m545_4dof",
+    (4, "thesis", False): "m545_4dof",
+    (4, "thesis", True): "m545_4dof",
+}
+
+
+def profile_for(dof: int, problem: str | None = None, noise: float = 0.0) -> str:
+    """The named profile for a scenario: `problem` None = quadratic; noise = (5.9)'s eta."""
+    return PROFILE_FOR[(int(dof), problem or "quadratic", bool(noise and noise > 0))]
+
+
 class ProfileError(ValueError):
     """A profile that cannot be found or parsed (one line naming it)."""
 

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from deepc_ros.bagio import bag_infos
+from deepc_ros.profiles import read_profile
 from deepc_ros.tools import demo
 
 C_PREC_2DOF, E_MAX_2DOF = 0.05, 0.15
@@ -83,3 +84,19 @@ def test_demo_full_chain_from_fresh_collection(tmp_path, capsys):
     (collected,) = bag_infos([out / "collect"])
     assert collected.duration >= 59.0
     assert np.isfinite(m["band_energy_1_2hz"])
+
+
+@pytest.mark.parametrize(
+    ("argv", "profile"),
+    [
+        ([], "m545_2dof"),
+        (["--noise", "0.02"], "m545_2dof_noisy"),  # the product profile diverges there
+        (["--noise", "0.02", "--profile", "m545_2dof"], "m545_2dof"),  # a named one is kept
+        (["--problem", "thesis"], "m545_2dof_thesis"),
+        (["--dof", "4", "--noise", "0.02"], "m545_4dof"),
+    ],
+)
+def test_demo_picks_the_profile_for_its_scenario(argv, profile):
+    _, values, chosen = demo.scenario_and_values(demo.make_parser().parse_args(argv))
+    assert chosen == profile
+    assert values["lambda_y"] == read_profile(profile).get("lambda_y", values["lambda_y"])

@@ -29,17 +29,16 @@ from deepc_ros.core.params import ControllerSettings
 from deepc_ros.experiment.chain import run_scenario
 from deepc_ros.experiment.plots import summary_table, write_plots
 from deepc_ros.experiment.scenario import Scenario, ScenarioError, validate
-from deepc_ros.profiles import PROFILES, ProfileError, controller_values, parse_assignments
+from deepc_ros.profiles import (
+    PROFILES,
+    ProfileError,
+    controller_values,
+    parse_assignments,
+    profile_for,
+)
 from deepc_ros.tools.cli import OneLineParser
 
 PROG = "deepc_demo"
-#: Profile per (DOF, problem): the named profiles of config/ (deepc_ros.profiles).
-PROFILE_FOR = {
-    (2, "quadratic"): "m545_2dof",
-    (2, "thesis"): "m545_2dof_thesis",
-    (4, "quadratic"): "m545_4dof",
-    (4, "thesis"): "m545_4dof",
-}
 
 
 def make_parser() -> argparse.ArgumentParser:
@@ -123,7 +122,7 @@ def _progress_factory():
 
 def scenario_and_values(args) -> tuple[Scenario, dict, str]:
     """The scenario, every controller parameter, and the profile used (ScenarioError)."""
-    profile = args.profile or PROFILE_FOR[(args.dof, args.problem or "quadratic")]
+    profile = args.profile or profile_for(args.dof, args.problem, args.noise)
     overrides = parse_assignments(args.param)
     if args.problem:
         overrides.setdefault("problem", args.problem)

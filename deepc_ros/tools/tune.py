@@ -63,7 +63,7 @@ def make_parser() -> argparse.ArgumentParser:
         s.add_argument("--out", default="tune_out")
         s.add_argument("--quiet", action="store_true", help="no progress lines")
         s.add_argument("--profile", default=None, metavar="NAME|FILE",
-                       help="profile to start from (default: m545_2dof / m545_4dof)")  # fmt: skip
+                       help="profile to start from (default: per --dof and --noise)")  # fmt: skip
     s = sub.choices["procedure"]
     s.add_argument("--lambda-y", type=_floats, default=[1e2, 1e4, 1e6, 1e8])
     s.add_argument("--sigma-target", type=float, default=0.01,
@@ -87,9 +87,9 @@ def _prepare(args):
     from deepc_ros.experiment.collect import collect
     from deepc_ros.experiment.scenario import Scenario, ScenarioError, validate
     from deepc_ros.experiment.tuning import Evaluator
-    from deepc_ros.profiles import controller_values
+    from deepc_ros.profiles import controller_values, profile_for
 
-    profile = args.profile or ("m545_4dof" if args.dof == 4 else None)
+    profile = args.profile or profile_for(args.dof, noise=args.noise)
     sc = Scenario(
         dof=args.dof, center=tuple(args.center), radius=args.radius, period=args.period,
         duration=args.duration, noise=args.noise, seed=args.seed,
