@@ -78,6 +78,34 @@ def profile_path(profile: str | os.PathLike) -> Path:
     return path
 
 
+class _rcl_log_held:
+    """Holds what rcl writes to stderr (fd 2) while it parses: a refused argument logs its
+    own "[ERROR] ... Failed to parse global arguments" beside the exception, which becomes
+    the one error line. `release()` (on success) writes the held output after all."""
+
+    def __enter__(self):
+        import sys
+        import tempfile
+
+        sys.stderr.flush()
+        self._file = tempfile.TemporaryFile()
+        self._saved = os.dup(2)
+        os.dup2(self._file.fileno(), 2)
+        self._keep = False
+        return self
+
+    def release(self) -> None:
+        self._keep = True
+
+    def __exit__(self, *exc) -> None:
+        os.dup2(self._saved, 2)
+        os.close(self._saved)
+        if self._keep:
+            self._file.seek(0)
+            os.write(2, self._file.read())
+        self._file.close()
+
+
 @functools.lru_cache(maxsize=32)
 def _parse(path: str, mtime: float, node: str, namespace: str) -> tuple:
     return _rcl_values(("--params-file", path), node, namespace, path)
@@ -91,12 +119,14 @@ def _rcl_values(args: tuple, node: str, namespace: str, what: str) -> tuple:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     ctx = Context()
     try:
-        rclpy.init(
-            context=ctx,
-            args=["--ros-args", *args],
-            signal_handler_options=SignalHandlerOptions.NO,
-        )
-    except Exception as exc:  # rcl's parser refuses the file
+        with _rcl_log_held() as held:
+            rclpy.init(
+                context=ctx,
+                args=["--ros-args", *args],
+                signal_handler_options=SignalHandlerOptions.NO,
+            )
+            held.release()
+    except Exception as exc:  # rcl's parser refuses the file (its own log line is dropped)
         raise ProfileError(f"cannot parse {what}: {' '.join(str(exc).split())}") from None
     try:
         reader = rclpy.create_node(
@@ -176,6 +206,12 @@ def controller_values(profile: str | os.PathLike | None = None, **overrides) -> 
     (names with dots may be passed as ``reference__radius=...``)."""
     values = default_values()
     if profile is not None:
-        values.update(read_profile(profile))
+        own = read_profile(profile)
+        if not own:  # e.g. another node's params file: it would silently run the defaults
+            raise ProfileError(
+                f"profile '{profile}' sets no {NODE_NAME} parameters (keys /**/{NODE_NAME} "
+                "or /**: under ros__parameters)"
+            )
+        values.update(own)
     values.update({k.replace("__", "."): v for k, v in overrides.items()})
     return values

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from deepc_ros.bagio import bag_infos
-from deepc_ros.profiles import read_profile
+from deepc_ros.profiles import config_dir, read_profile
 from deepc_ros.tools import demo
 
 C_PREC_2DOF, E_MAX_2DOF = 0.05, 0.15
@@ -20,18 +20,25 @@ def test_demo_rejects_a_circle_outside_the_workspace(tmp_path, capsys):
     assert not (tmp_path / "o").exists()
 
 
+CONFIG = config_dir()
+
+
 @pytest.mark.parametrize(
     "args, word",
     [(["--radius", "-1"], "--radius"), (["--period", "2"], "--period"),
      (["--noise", "nan"], "--noise"), (["--profile", "nope"], "profile 'nope' not found"),
      (["--param", "lambda_g"], "not NAME=VALUE"),
      (["--param", "lambda_g=-1.0"], "'lambda_g' must be >= 0"),
-     (["--param", "no_such=1.0"], "unknown parameter 'no_such'")],
+     (["--param", "no_such=1.0"], "unknown parameter 'no_such'"),
+     (["--param", "lambda_g=abc"], "'lambda_g' must be a number, got 'abc'"),
+     (["--param", "t_ini=2.5"], "'t_ini' must be an integer"),
+     (["--param", "Q=[1.0, 'a']"], "cannot parse Q=[1.0, 'a']"),  # rcl's own log line held
+     (["--profile", str(CONFIG / "sim.yaml")], "sets no deepc_controller parameters")],
 )  # fmt: skip
-def test_demo_rejects_bad_settings_with_one_line(tmp_path, capsys, args, word):
+def test_demo_rejects_bad_settings_with_one_line(tmp_path, capfd, args, word):
     code = demo.main([*args, "--duration", "1", "--collect-duration", "5",
                       "--out", str(tmp_path / "o")])  # fmt: skip
-    err = capsys.readouterr().err.strip().splitlines()
+    err = capfd.readouterr().err.strip().splitlines()  # fd 2 too: what rcl writes itself
     assert code == 1 and len(err) == 1 and word in err[0], err
 
 

@@ -51,7 +51,11 @@ class Spec:
     def check(self, value) -> str | None:
         """What is wrong with `value` for this parameter (None if nothing)."""
         if self.kind in ("int", "double"):
+            if not _is_number(value):
+                return f"must be a number, got {value!r}"
             v = float(value)
+            if self.kind == "int" and math.isfinite(v) and v != int(v):
+                return f"must be an integer, got {value}"
             if math.isnan(v):
                 return "is NaN"
             if self.low is not None and v < self.low:
@@ -60,9 +64,18 @@ class Spec:
                 return f"must be <= {self.high:g}, got {value}"
         if self.choices and value not in self.choices:
             return f"must be one of {', '.join(self.choices)}, got '{value}'"
-        if self.kind == "double_array" and any(math.isnan(float(v)) for v in value):
-            return "contains NaN"
+        if self.kind.endswith("_array") and not isinstance(value, (list, tuple, np.ndarray)):
+            return f"must be a list, got {value!r}"
+        if self.kind == "double_array":
+            if not all(_is_number(v) for v in value):
+                return f"must be a list of numbers, got {list(value)!r}"
+            if any(math.isnan(float(v)) for v in value):
+                return "contains NaN"
         return None
+
+
+def _is_number(value) -> bool:
+    return isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
 
 
 _S = Spec
