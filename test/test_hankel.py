@@ -158,8 +158,12 @@ def test_artifact_round_trip_without_pickle(tmp_path):
 def test_corrupt_and_foreign_files_give_clear_errors(tmp_path):
     bad = tmp_path / "corrupt.npz"
     bad.write_bytes(b"PK\x03\x04 definitely not a zip")
-    with pytest.raises(ArtifactError, match="cannot read Hankel artifact"):
+    with pytest.raises(ArtifactError, match="not an .npz archive"):
         HankelData.load(bad)
+    text = tmp_path / "README.md"  # the wrong file (numpy calls it "pickled data")
+    text.write_text("# not an artifact\n")
+    with pytest.raises(ArtifactError, match="is not a Hankel artifact .not an .npz archive"):
+        HankelData.load(text)
     with pytest.raises(ArtifactError, match="not found"):
         HankelData.load(tmp_path / "missing.npz")
     other = tmp_path / "other.npz"

@@ -387,6 +387,10 @@ class HankelData:
         path = Path(path)
         if not path.is_file():
             raise ArtifactError(f"Hankel artifact not found: {path}")
+        if not zipfile.is_zipfile(path):  # np.load would call any other file "pickled data"
+            raise ArtifactError(
+                f"{path} is not a Hankel artifact (not an .npz archive; build_hankel writes one)"
+            )
         try:
             with np.load(path, allow_pickle=False) as z:
                 missing = [k for k in ("Up", "Yp", "Uf", "Yf", "meta") if k not in z.files]
