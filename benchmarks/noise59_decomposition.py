@@ -7,8 +7,9 @@ Runs benchmarks/suite.py unchanged except for what the controller measures while
 - true:  the noise-free shovel point and joint angles while tracking (collection stays noisy),
          so the result shows what the noisy *data* alone cost;
 - kf:    the noisy measurement through a steady-state Kalman filter on an ARX(2, 3) model
-         identified from the artifact's Hankel columns (no plant model), measurement noise
-         from (5.9) at the data's mean output, process noise the ARX residuals x --kf-q.
+         identified from the artifact's Hankel columns (core.baselines.ARXModel; no plant
+         model), measurement noise from (5.9) at the data's mean output, process noise the
+         ARX residual x --kf-q.
 An experiment, not a product path: it swaps M545Sim.step and ControlLoop._decide in this
 process only (the suite's workers are forked from it) and prints the filter's error beside
 the table. Results: docs/results/2026-12-22-suite.md, "Noise (5.9)".
@@ -31,51 +32,39 @@ NA, NB = 2, 3  # ARX orders: outputs, inputs (the actuators' lag)
 STATE: dict = {}
 
 
-def arx_from_hankel(data):
-    """Least-squares ARX(NA, NB) + offset over every column of the artifact: (A_i, B_j, c, Q)."""
-    m, p = len(data.input_names), len(data.output_names)
-    length = data.t_ini + data.n
-    u = np.vstack([data.Up, data.Uf]).reshape(length, m, -1)
-    y = np.vstack([data.Yp, data.Yf]).reshape(length, p, -1)
-    rows, target = [], []
-    for k in range(max(NA, NB - 1), length):
-        reg = [y[k - i] for i in range(1, NA + 1)] + [u[k - j] for j in range(NB)]
-        rows.append(np.vstack([*reg, np.ones((1, u.shape[2]))]).T)
-        target.append(y[k].T)
-    x, t = np.vstack(rows), np.vstack(target)
-    theta = np.linalg.lstsq(x, t, rcond=None)[0]
-    a = [theta[i * p : (i + 1) * p].T for i in range(NA)]
-    b = [theta[NA * p + j * m : NA * p + (j + 1) * m].T for j in range(NB)]
-    return a, b, theta[-1], np.cov((t - x @ theta).T)
-
-
 class ArxKalman:
-    """Steady-state Kalman filter of the outputs, state = the last NA true outputs."""
+    """Steady-state Kalman filter of the outputs on core.baselines.ARXModel (the ARX-MPC
+    baseline's model, pairing 'same': y_k from y_{k-1..k-NA}, u_{k-1..k-NB}); state = the last
+    NA true outputs, the inputs known."""
 
     def __init__(self, data, eta: float, q_scale: float):
         import scipy.linalg
 
-        a, self.b, self.c, q_res = arx_from_hankel(data)
+        from deepc_ros.core.baselines import ARXModel
+
+        model = ARXModel.identify(data, na=NA, nb=NB)
+        self.b, self.c = model.B, model.b
         p = self.p = len(data.output_names)
         f = np.zeros((NA * p, NA * p))
-        f[:p] = np.hstack(a)
+        f[:p] = np.hstack(list(model.A))
         f[p:, :-p] = np.eye((NA - 1) * p)
         h = np.eye(p, NA * p)
         mean_y = np.abs(data.Yp).reshape(data.t_ini, p, -1).mean(axis=(0, 2))
         r = np.diag((eta * mean_y) ** 2)  # (5.9): eta * |y|, a sign flip each sample
         q = np.zeros_like(f)
-        q[:p, :p] = q_scale * q_res + 1e-12 * np.eye(p)
+        q[:p, :p] = (q_scale * model.rmse**2 + 1e-12) * np.eye(p)
         pp = scipy.linalg.solve_discrete_are(f.T, h.T, q, r)
         self.f, self.h = f, h
         self.k = pp @ h.T @ np.linalg.inv(h @ pp @ h.T + r)
         self.x = None
 
     def step(self, y, us):
+        """`y` the measurement now, `us` the commands sent so far (newest last: u_{k-1})."""
         if self.x is None or len(us) < NB:
             self.x = np.tile(y, NA)
             return y
         x = self.f @ self.x
-        x[: self.p] += self.c + sum(self.b[j] @ us[-1 - j] for j in range(NB))
+        x[: self.p] += self.c + sum(self.b[i] @ us[-1 - i] for i in range(NB))
         self.x = x + self.k @ (y - self.h @ x)
         return self.x[: self.p].copy()
 
