@@ -41,21 +41,30 @@ def forward_sigint() -> bool:
         return False
     if signal.getsignal(signal.SIGINT) in (signal.SIG_IGN, signal.SIG_DFL, None):
         signal.signal(signal.SIGINT, signal.default_int_handler)
-    if not any(t.name == "sigint-forward" for t in threading.enumerate()):
-        threading.Thread(target=_forward, name="sigint-forward", daemon=True).start()
+    take_blocked((signal.SIGINT,), _forward, "sigint-forward")
     return True
 
 
-def _forward() -> None:
+def take_blocked(signals, on_signal, name: str) -> None:
+    """Start (once per `name`) the daemon thread that takes the blocked `signals` with
+    sigwait and calls `on_signal(signum)` for each."""
+
+    def loop():
+        while True:
+            on_signal(signal.sigwait(set(signals)))
+
+    if not any(t.name == name for t in threading.enumerate()):
+        threading.Thread(target=loop, name=name, daemon=True).start()
+
+
+def _forward(signum: int) -> None:
     import _thread
 
-    while True:
-        signum = signal.sigwait({signal.SIGINT})
-        event = _deferred
-        if event is not None:
-            event.set()
-        else:
-            _thread.interrupt_main(signum)
+    event = _deferred
+    if event is not None:
+        event.set()
+    else:
+        _thread.interrupt_main(signum)
 
 
 @contextlib.contextmanager

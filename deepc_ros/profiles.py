@@ -16,10 +16,13 @@ Profiles (config/):
 
 from __future__ import annotations
 
+import contextlib
 import functools
 import json
 import math
 import os
+import sys
+import tempfile
 from pathlib import Path
 
 NODE_NAME = "deepc_controller"
@@ -32,23 +35,15 @@ PROFILES = {
 }
 
 
-#: The profile for (DOF, problem, noisy measurements) when none is named: the one place the
-#: tools (deepc_demo, deepc_tune) and the scenario suite choose it. 4-DOF has one profile.
-PROFILE_FOR = {
-    (2, "quadratic", False): "m545_2dof",
-    (2, "quadratic", True): "m545_2dof_noisy",
-    (2, "thesis", False): "m545_2dof_thesis",
-    (2, "thesis", True): "m545_2dof_thesis",
-    (4, "quadratic", False): "m545_4dof",
-    (4, "quadratic", True): "m545_4dof",
-    (4, "thesis", False): "m545_4dof",
-    (4, "thesis", True): "m545_4dof",
-}
-
-
 def profile_for(dof: int, problem: str | None = None, noise: float = 0.0) -> str:
-    """The named profile for a scenario: `problem` None = quadratic; noise = (5.9)'s eta."""
-    return PROFILE_FOR[(int(dof), problem or "quadratic", bool(noise and noise > 0))]
+    """The named profile for a scenario when none is named (`problem` None = quadratic, noise
+    = (5.9)'s eta): the one place deepc_demo, deepc_tune and the scenario suite choose it.
+    4-DOF has one profile; the noisy one is the product problem's at 2-DOF."""
+    if int(dof) == 4:
+        return "m545_4dof"
+    if problem == "thesis":
+        return "m545_2dof_thesis"
+    return "m545_2dof_noisy" if noise and noise > 0 else RECOMMENDED
 
 
 class ProfileError(ValueError):
@@ -78,32 +73,22 @@ def profile_path(profile: str | os.PathLike) -> Path:
     return path
 
 
-class _rcl_log_held:
-    """Holds what rcl writes to stderr (fd 2) while it parses: a refused argument logs its
-    own "[ERROR] ... Failed to parse global arguments" beside the exception, which becomes
-    the one error line. `release()` (on success) writes the held output after all."""
-
-    def __enter__(self):
-        import sys
-        import tempfile
-
-        sys.stderr.flush()
-        self._file = tempfile.TemporaryFile()
-        self._saved = os.dup(2)
-        os.dup2(self._file.fileno(), 2)
-        self._keep = False
-        return self
-
-    def release(self) -> None:
-        self._keep = True
-
-    def __exit__(self, *exc) -> None:
-        os.dup2(self._saved, 2)
-        os.close(self._saved)
-        if self._keep:
-            self._file.seek(0)
-            os.write(2, self._file.read())
-        self._file.close()
+@contextlib.contextmanager
+def _rcl_log_held():
+    """Holds what rcl writes to stderr (fd 2) inside: a refused argument logs its own
+    "[ERROR] ... Failed to parse global arguments" beside the exception, which becomes the one
+    error line; without an exception the held output is written after all."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as held:
+        os.dup2(held.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+        held.seek(0)
+        os.write(2, held.read())
 
 
 @functools.lru_cache(maxsize=32)
@@ -119,13 +104,12 @@ def _rcl_values(args: tuple, node: str, namespace: str, what: str) -> tuple:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     ctx = Context()
     try:
-        with _rcl_log_held() as held:
+        with _rcl_log_held():
             rclpy.init(
                 context=ctx,
                 args=["--ros-args", *args],
                 signal_handler_options=SignalHandlerOptions.NO,
             )
-            held.release()
     except Exception as exc:  # rcl's parser refuses the file (its own log line is dropped)
         raise ProfileError(f"cannot parse {what}: {' '.join(str(exc).split())}") from None
     try:

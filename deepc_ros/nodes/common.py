@@ -181,32 +181,28 @@ class StopSignals:
 
     def __init__(self):
         import signal
-        import threading
 
         from deepc_ros.entry import STOP_SIGNALS as stop
+        from deepc_ros.entry import take_blocked
 
         self.received: int | None = None
         for sig in stop:
             signal.signal(sig, self._handle)
         if set(stop) <= signal.pthread_sigmask(signal.SIG_BLOCK, []):
-            threading.Thread(target=self._wait, args=(stop,), name="stop-signals",
-                             daemon=True).start()  # fmt: skip
+            take_blocked(stop, self._taken, "stop-signals")
 
     def _handle(self, signum, frame):
         if self.received is not None:
             raise KeyboardInterrupt
         self.received = signum
 
-    def _wait(self, stop) -> None:
+    def _taken(self, signum: int) -> None:
         import _thread
-        import signal
 
-        while True:
-            signum = signal.sigwait(stop)
-            if self.received is None:
-                self.received = signum
-            else:  # the second one: KeyboardInterrupt in the main thread, as without sigwait
-                _thread.interrupt_main(signum)
+        if self.received is None:
+            self.received = signum
+        else:  # the second one: KeyboardInterrupt in the main thread, as without sigwait
+            _thread.interrupt_main(signum)
 
     def __bool__(self) -> bool:
         return self.received is not None
